@@ -1,0 +1,119 @@
+"""meshio export of body and garment sequences: an XDMF time series and per-frame OBJ/PLY.
+
+All writes are atomic: files are written under a temporary name in the target folder and
+moved into place with ``os.replace``, so an interrupted run never leaves a half file.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import meshio
+import numpy as np
+
+FRAME_FORMATS = ("obj", "ply")
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: str | os.PathLike, obj) -> None:
+    """Write ``obj`` as indented JSON atomically."""
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def write_xdmf_sequence(path: str | os.PathLike, meshes: dict[str, tuple[np.ndarray, np.ndarray]],
+                        times: np.ndarray) -> None:
+    """Write named mesh sequences into one XDMF time series (``path`` and its ``.h5``).
+
+    ``meshes`` maps a name to (positions (T,N,3) m, faces (F,3)). The grid's points are the
+    first frame; every step carries point data ``position`` (N,3) and ``displacement``
+    (position minus first frame; ParaView: Warp By Vector), and the cells carry ``part``
+    (index into the names, in order). ``times`` (T,) seconds.
+    """
+    path = Path(path).resolve()
+    names = list(meshes)
+    T = len(times)
+    pts, cells, part, offset = [], [], [], 0
+    for i, name in enumerate(names):
+        x, f = meshes[name]
+        if x.shape[0] != T:
+            raise ValueError(f"{name}: {x.shape[0]} frames, expected {T}")
+        pts.append(x)
+        cells.append(np.asarray(f, np.int64) + offset)
+        part.append(np.full(len(f), i, np.int32))
+        offset += x.shape[1]
+    X = np.concatenate(pts, axis=1).astype(np.float64)
+    tmpdir = Path(tempfile.mkdtemp(dir=path.parent, prefix=".xdmf."))
+    try:
+        tmp = tmpdir / path.name
+        # meshio 5.3 opens the data file relative to the working directory, so write from
+        # inside the temporary folder (restored below)
+        cwd = os.getcwd()
+        os.chdir(tmpdir)
+        try:
+            _write_series(path.name, X, cells, part, times)
+        finally:
+            os.chdir(cwd)
+        h5 = tmp.with_suffix(".h5")
+        os.replace(h5, path.with_suffix(".h5"))
+        os.replace(tmp, path)
+    finally:
+        shutil.rmtree(tmpdir, ignore_errors=True)
+    atomic_write_json(path.with_suffix(".parts.json"), {"parts": names})
+
+
+def _write_series(name, X, cells, part, times):
+    with meshio.xdmf.TimeSeriesWriter(name) as w:
+        w.write_points_cells(X[0], [("triangle", np.concatenate(cells))])
+        for t in range(len(times)):
+            w.write_data(float(times[t]), point_data={"position": X[t], "displacement": X[t] - X[0]},
+                         cell_data={"part": [np.concatenate(part)]})
+
+
+def read_xdmf_sequence(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read back what :func:`write_xdmf_sequence` wrote: (times (T,), positions (T,N,3),
+    faces (F,3), part (F,))."""
+    path = Path(path).resolve()
+    cwd = os.getcwd()
+    os.chdir(path.parent)  # see _write_series: meshio resolves the .h5 against the cwd
+    try:
+        with meshio.xdmf.TimeSeriesReader(path.name) as r:
+            points, cells = r.read_points_cells()
+            times, X, part = [], [], None
+            for k in range(r.num_steps):
+                t, pd, cd = r.read_data(k)
+                times.append(t)
+                X.append(pd["position"])
+                part = cd["part"][0]
+    finally:
+        os.chdir(cwd)
+    return np.array(times), np.stack(X), cells[0].data, part
+
+
+def write_frame_meshes(folder: str | os.PathLike, name: str, positions: np.ndarray, faces: np.ndarray,
+                       fmt: str = "obj") -> list[Path]:
+    """Write ``positions`` (T,N,3) as ``folder/name_0000.fmt`` ... (OBJ or PLY), atomically."""
+    if fmt not in FRAME_FORMATS:
+        raise ValueError(f"per-frame format {fmt!r} is not one of {FRAME_FORMATS}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    out = []
+    for t, x in enumerate(positions):
+        p = folder / f"{name}_{t:04d}.{fmt}"
+        tmp = folder / f".{p.stem}.tmp.{fmt}"
+        meshio.write(str(tmp), meshio.Mesh(np.asarray(x, np.float64), [("triangle", np.asarray(faces, np.int32))]),
+                     file_format=fmt if fmt == "obj" else "ply")
+        os.replace(tmp, p)
+        out.append(p)
+    return out

@@ -1,0 +1,325 @@
+"""Garments: templates generated or cut around a body, or loaded from a mesh file.
+
+Every garment comes out remeshed to a target edge length, manifold with boundary, free of
+degenerate triangles, outside the body by at least ``MIN_CLEARANCE`` in the rest pose,
+with pinned vertices (where the body holds it) and skinning weights transferred from the
+nearest point on the body surface (barycentric blend of that triangle's vertex weights).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .body import BodyModel, load_anny
+from .errors import MeshError, SceneError
+from .geometry import TriangleMeshQuery
+from . import mesh_ops
+
+MIN_CLEARANCE = 0.004  # m: rest-pose gap kept between cloth and body skin
+
+TEMPLATES = ("skirt", "dress", "tshirt", "pants")
+
+
+@dataclass
+class Material:
+    """Cloth material. density kg/m^2; stretch and shear N/m (membrane stiffness);
+    bending N*m (hinge stiffness); damping s (stiffness-proportional, Rayleigh beta);
+    friction: Coulomb coefficient against the body (-)."""
+
+    density: float = 0.2
+    stretch: float = 50.0
+    shear: float = 10.0
+    bending: float = 2e-6
+    damping: float = 0.005
+    friction: float = 0.5
+
+    @staticmethod
+    def from_dict(d: dict | None, where: str) -> "Material":
+        """Validated Material from a scene's ``material`` mapping."""
+        d = dict(d or {})
+        names = [f.name for f in fields(Material)]
+        for k in d:
+            if k not in names:
+                raise SceneError(f"{where}: unknown key {k!r} (expected one of {', '.join(names)})")
+        m = Material(**{k: d[k] for k in d})
+        for k in names:
+            v = getattr(m, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise SceneError(f"{where}.{k}: expected a finite number, got {v!r}")
+            if k in ("density", "stretch") and v <= 0:
+                raise SceneError(f"{where}.{k}: must be positive, got {v!r}")
+            if v < 0:
+                raise SceneError(f"{where}.{k}: must be non-negative, got {v!r}")
+            setattr(m, k, float(v))
+        return m
+
+
+@dataclass
+class Garment:
+    """A garment in the body's rest pose.
+
+    rest_vertices (N,3) float64 metres; faces (F,3) int64 outward-oriented; pinned (P,)
+    int64 vertex indices that follow the body by skinning; skin_weights (N,J) float32.
+    """
+
+    name: str
+    template: str
+    rest_vertices: np.ndarray
+    faces: np.ndarray
+    pinned: np.ndarray
+    skin_weights: np.ndarray
+    material: Material = field(default_factory=Material)
+    edge_length: float = 0.0
+
+    @property
+    def num_vertices(self) -> int:
+        return len(self.rest_vertices)
+
+
+# ---------------------------------------------------------------- body sampling helpers
+def _body_outline(v: np.ndarray, y: float, cx: float, cz: float, bins: int, slab: float = 0.03) -> np.ndarray:
+    """Largest radial extent (bins,) of points ``v`` (M,3) within a slab at height ``y``."""
+    sel = v[np.abs(v[:, 1] - y) < slab]
+    r = np.full(bins, np.nan)
+    if len(sel):
+        ang = np.arctan2(sel[:, 2] - cz, sel[:, 0] - cx)
+        rad = np.hypot(sel[:, 0] - cx, sel[:, 2] - cz)
+        k = ((ang + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+        np.fmax.at(r, k, rad)
+    if np.isnan(r).all():
+        return np.zeros(bins)
+    good = ~np.isnan(r)
+    idx = np.arange(bins)
+    r = np.interp(idx, np.concatenate([idx[good] - bins, idx[good], idx[good] + bins]), np.tile(r[good], 3))
+    # widen each bin's value to its neighbours: a sector is bounded by points just outside it too
+    return np.maximum.reduce([np.roll(r, s) for s in (-1, 0, 1)])
+
+
+def _grid_tube(rings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate rings (R,C,3) (top to bottom, closed around) into a tube."""
+    R, C = rings.shape[:2]
+    idx = np.arange(R * C).reshape(R, C)
+    faces = []
+    for r in range(R - 1):
+        for c in range(C):
+            a, b = idx[r, c], idx[r, (c + 1) % C]
+            d, e = idx[r + 1, c], idx[r + 1, (c + 1) % C]
+            if (r + c) % 2 == 0:
+                faces += [[a, d, e], [a, e, b]]
+            else:
+                faces += [[a, d, b], [b, d, e]]
+    return rings.reshape(-1, 3).astype(np.float64), np.asarray(faces, dtype=np.int64)
+
+
+def _orient_outward(v: np.ndarray, f: np.ndarray, cx: float, cz: float) -> np.ndarray:
+    n = mesh_ops.face_normals(v, f)
+    c = v[f].mean(1)
+    radial = np.stack([c[:, 0] - cx, np.zeros(len(c)), c[:, 2] - cz], 1)
+    return f[:, ::-1].copy() if (n * radial).sum() < 0 else f
+
+
+def _push_out(v: np.ndarray, body: TriangleMeshQuery, clearance: float, iters: int = 4) -> np.ndarray:
+    """Move vertices closer than ``clearance`` to the body (or inside it) out along the
+    direction from their nearest body point (or the body normal when inside)."""
+    v = v.copy()
+    fn = mesh_ops.face_normals(body.v, body.f)
+    for _ in range(iters):
+        sd, res = body.signed_distance(v)
+        bad = sd < clearance
+        if not bad.any():
+            break
+        n = fn[res["face"][bad]]
+        v[bad] = res["point"][bad] + n * clearance * 1.25
+    return v
+
+
+def _smooth(v: np.ndarray, f: np.ndarray, iters: int, lam: float = 0.5, fixed: np.ndarray | None = None) -> np.ndarray:
+    e = mesh_ops.unique_edges(f)
+    n = len(v)
+    deg = np.bincount(e.ravel(), minlength=n).astype(np.float64)
+    for _ in range(iters):
+        acc = np.zeros_like(v)
+        np.add.at(acc, e[:, 0], v[e[:, 1]])
+        np.add.at(acc, e[:, 1], v[e[:, 0]])
+        target = acc / np.maximum(deg, 1)[:, None]
+        step = lam * (target - v)
+        if fixed is not None:
+            step[fixed] = 0
+        v = v + step
+    return v
+
+
+def _top_loop(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
+    loops = mesh_ops.boundary_loops(f)
+    if not loops:
+        raise MeshError(f"{where}: garment has no boundary, so no waistband or collar to pin")
+    return max(loops, key=lambda L: v[L, 1].mean())
+
+
+# ---------------------------------------------------------------- templates
+def _tube_garment(body: BodyModel, p: dict, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Skirt or dress: an open tube from the waist down, flaring to the hem."""
+    v = body.rest_vertices.numpy().astype(np.float64)
+    H = body.height
+    legs = body.part_mask("torso", "pelvis", "upperleg_l", "upperleg_r", "lowerleg_l", "lowerleg_r").numpy()
+    core = v[legs]
+    waist_y = p["waist"] * H
+    near = core[np.abs(core[:, 1] - waist_y) < 0.03]
+    cx, cz = 0.0, float(near[:, 2].mean())
+    L = p["edge_length"]
+    bins = 72
+    length = p["length"]
+    rows = max(3, int(math.ceil(length / (L * math.sqrt(3) / 2))) + 1)
+    r_w = _body_outline(core, waist_y, cx, cz, bins) + p["ease"]
+    hem_extra = p["flare"]
+    ys = waist_y - np.linspace(0.0, length, rows)
+    radii = np.empty((rows, bins))
+    for i, y in enumerate(ys):
+        s = (waist_y - y) / length
+        r = r_w + hem_extra * s ** 1.5
+        rb = _body_outline(core, y, cx, cz, bins) + p["ease"]
+        radii[i] = np.maximum(r, rb)
+        if i:
+            radii[i] = np.maximum(radii[i], radii[i - 1])  # hangs: never narrower below
+    # columns from the mean hem circumference; remeshing evens out the waist
+    cols = max(12, int(math.ceil(2 * math.pi * radii[-1].mean() / L)))
+    theta = np.linspace(-math.pi, math.pi, cols, endpoint=False) + math.pi / cols
+    ang_bins = -math.pi + (np.arange(bins) + 0.5) * 2 * math.pi / bins
+    rings = np.empty((rows, cols, 3))
+    for i in range(rows):
+        r = np.interp(theta, ang_bins, radii[i], period=2 * math.pi)
+        rings[i, :, 0] = cx + r * np.cos(theta)
+        rings[i, :, 1] = ys[i]
+        rings[i, :, 2] = cz + r * np.sin(theta)
+    gv, gf = _grid_tube(rings)
+    gf = _orient_outward(gv, gf, cx, cz)
+    return gv, gf
+
+
+def _cut_garment(body: BodyModel, p: dict, kind: str, where: str, phenotype: dict) -> tuple[np.ndarray, np.ndarray]:
+    """T-shirt or pants: the body's part region cut from the fine Anny mesh, offset outward."""
+    fine = load_anny(phenotype, topology="notoes", where=where)
+    v = fine.rest_vertices.numpy().astype(np.float64)
+    f = fine.faces.numpy()
+    H = fine.height
+    y = v[:, 1]
+    if kind == "tshirt":
+        keep = fine.part_mask("torso", "pelvis", "upperarm_l", "upperarm_r").numpy()
+        keep &= y > p["hem"] * H
+        for side in ("L", "R"):
+            sh = fine.bone_heads[fine.bone(f"upperarm01.{side}")].numpy()
+            arm = fine.part_mask(f"upperarm_{side.lower()}").numpy()
+            keep &= ~(arm & (np.linalg.norm(v - sh, axis=1) > p["sleeve"]))
+    else:
+        keep = fine.part_mask("torso", "pelvis", "upperleg_l", "upperleg_r", "lowerleg_l", "lowerleg_r").numpy()
+        keep &= (y < p["waist"] * H) & (y > p["hem"] * H)
+    fkeep = keep[f].all(1)
+    if fkeep.sum() < 10:
+        raise MeshError(f"{where}: the {kind} region of the body is empty; check the template parameters")
+    sv, sf, _ = mesh_ops.clean_submesh(v, f[fkeep], where=where)
+    n = mesh_ops.vertex_normals(sv, sf)
+    sv = sv + n * p["ease"]
+    sv = _smooth(sv, sf, iters=10, lam=0.5)
+    return sv, sf
+
+
+TEMPLATE_DEFAULTS = {
+    # waist/hem: fractions of body height; length, flare, ease, sleeve, edge_length: metres
+    "skirt": dict(waist=0.60, length=0.45, flare=0.16, ease=0.02, edge_length=0.03),
+    "dress": dict(waist=0.60, length=0.80, flare=0.30, ease=0.02, edge_length=0.03),
+    "tshirt": dict(hem=0.52, sleeve=0.18, ease=0.015, edge_length=0.03),
+    "pants": dict(waist=0.60, hem=0.09, ease=0.015, edge_length=0.03),
+}
+
+
+def template_params(template: str, params: dict | None, where: str) -> dict:
+    """Defaults of ``template`` overridden by ``params``, validated (positive numbers)."""
+    if template not in TEMPLATES:
+        raise SceneError(f"{where}: unknown garment template {template!r} (expected one of {', '.join(TEMPLATES)})")
+    out = dict(TEMPLATE_DEFAULTS[template])
+    for k, val in (params or {}).items():
+        if k not in out:
+            raise SceneError(f"{where}.params: unknown key {k!r} for template {template!r} "
+                             f"(expected one of {', '.join(out)})")
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+            raise SceneError(f"{where}.params.{k}: expected a positive number, got {val!r}")
+        out[k] = float(val)
+    if out["edge_length"] < 0.005:
+        raise SceneError(f"{where}.params.edge_length: {out['edge_length']} m is below the 0.005 m minimum")
+    for k in ("waist", "hem"):
+        if k in out and out[k] >= 1:
+            raise SceneError(f"{where}.params.{k}: a fraction of body height below 1, got {out[k]}")
+    return out
+
+
+def transfer_weights(points: np.ndarray, body: BodyModel) -> np.ndarray:
+    """Skinning weights (N,J) for ``points`` (N,3) from their nearest body surface points."""
+    q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
+    res = q.closest(points)
+    w = body.weights.numpy().astype(np.float64)
+    tri = body.faces.numpy()[res["face"]]
+    out = np.einsum("nk,nkj->nj", res["bary"], w[tri])
+    return (out / out.sum(1, keepdims=True)).astype(np.float32)
+
+
+def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body: BodyModel,
+                   material: Material, edge_length: float | None, pins, where: str) -> Garment:
+    """Remesh (when ``edge_length``), clear the body, pick pins, transfer weights."""
+    mesh_ops.validate_mesh(v, f, where=where)
+    if edge_length:
+        v, f = mesh_ops.remesh_isotropic(v, f, edge_length, where=where)
+    q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
+    v = _push_out(v, q, MIN_CLEARANCE)
+    mesh_ops.validate_mesh(v, f, where=where)
+    if pins is None or pins == "top":
+        pinned = _top_loop(v, f, where)
+    else:
+        pinned = np.asarray(pins, dtype=np.int64)
+        bad = np.nonzero((pinned < 0) | (pinned >= len(v)))[0]
+        if len(bad):
+            raise SceneError(f"{where}.pins[{bad[0]}] = {pinned[bad[0]]} is not a vertex index in [0, {len(v)})")
+    w = transfer_weights(v, body)
+    return Garment(name, template, v, f, np.unique(pinned), w, material, edge_length or 0.0)
+
+
+def make_template(template: str, body: BodyModel, params: dict | None = None, material: Material | None = None,
+                  name: str | None = None, phenotype: dict | None = None, where: str | None = None) -> Garment:
+    """Build garment ``template`` (one of TEMPLATES) around ``body``.
+
+    ``phenotype`` is the Anny phenotype of the body, used to cut t-shirts and pants from the
+    fine Anny mesh of the same person. Parameters: see TEMPLATE_DEFAULTS.
+    """
+    where = where or f"garment {name or template!r}"
+    p = template_params(template, params, where)
+    if template in ("skirt", "dress"):
+        v, f = _tube_garment(body, p, where)
+    else:
+        v, f = _cut_garment(body, p, template, where, phenotype or {})
+    return finish_garment(name or template, template, v, f, body, material or Material(), p["edge_length"],
+                          "top", where)
+
+
+def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Material | None = None,
+                      name: str | None = None, edge_length: float | None = None, where: str | None = None) -> Garment:
+    """A garment from an OBJ/PLY file in the body's rest pose; ``pins`` a list of vertex
+    indices or ``"top"`` (the highest boundary loop); optional remeshing to ``edge_length``."""
+    import trimesh
+
+    path = Path(path)
+    where = where or str(path)
+    if not path.is_file():
+        raise SceneError(f"{where}: garment mesh file {str(path)!r} does not exist")
+    if path.suffix.lower() not in (".obj", ".ply"):
+        raise SceneError(f"{where}: garment mesh {str(path)!r} must be .obj or .ply")
+    try:
+        m = trimesh.load(path, process=False, force="mesh")
+    except Exception as e:  # noqa: BLE001
+        raise SceneError(f"{where}: cannot read {str(path)!r} ({e})") from None
+    v = np.asarray(m.vertices, dtype=np.float64)
+    f = np.asarray(m.faces, dtype=np.int64)
+    mesh_ops.validate_mesh(v, f, where=str(path))
+    return finish_garment(name or path.stem, "mesh", v, f, body, material or Material(), edge_length, pins, where)

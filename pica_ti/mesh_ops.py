@@ -1,0 +1,976 @@
+"""Triangle-mesh utilities: topology queries, validation, cleaning and isotropic remeshing.
+
+Conventions
+-----------
+* ``vertices``: (N, 3) float array of positions in metres.
+* ``faces``: (F, 3) integer array of vertex indices; a face (a, b, c) is oriented
+  counter-clockwise when seen from the side its normal points to.
+* Undirected edges are (a, b) rows with a < b.
+
+Everything here is plain numpy/scipy.  The remesher keeps its connectivity in
+Python sets/lists (one set of incident faces per vertex) and does the geometric
+bulk work (relaxation, projection) vectorised.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from pica_ti.errors import MeshError
+
+__all__ = [
+    "unique_edges",
+    "edge_face_counts",
+    "boundary_loops",
+    "validate_mesh",
+    "largest_component",
+    "clean_submesh",
+    "remesh_isotropic",
+    "edge_lengths",
+    "face_areas",
+    "face_normals",
+    "vertex_normals",
+    "aspect_ratios",
+]
+
+
+# ----------------------------------------------------------------------------
+# small internal helpers
+# ----------------------------------------------------------------------------
+
+def _as_faces(faces) -> np.ndarray:
+    f = np.asarray(faces)
+    if f.size == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    return f.reshape(-1, 3).astype(np.int64, copy=False)
+
+
+def _edge_keys(faces: np.ndarray):
+    """Half-edges of ``faces`` (F,3): origin u (3F,), destination w (3F,), undirected key, n.
+
+    Half-edge k = 3*f + i runs from faces[f, i] to faces[f, (i+1) % 3].
+    """
+    u = faces.reshape(-1)
+    w = faces[:, [1, 2, 0]].reshape(-1)
+    n = int(faces.max()) + 1 if faces.size else 1
+    lo = np.minimum(u, w)
+    hi = np.maximum(u, w)
+    return u, w, lo * n + hi, n
+
+
+def _half_edge_pairs(faces: np.ndarray):
+    """Pairs (h1, h2) of half-edges lying on the same undirected edge.
+
+    For an edge used by k faces, k-1 consecutive pairs are produced (enough for
+    connectivity).  Returns (h1, h2, key, n).
+    """
+    u, w, key, n = _edge_keys(faces)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    same = ks[1:] == ks[:-1]
+    return order[:-1][same], order[1:][same], key, n
+
+
+def _corner_fans(faces: np.ndarray):
+    """Label the corners (3F,) of ``faces`` by vertex fan.
+
+    Two corners at the same vertex are in the same fan when their faces share an
+    edge incident to that vertex.  Returns (labels (3F,), corner_vertex (3F,),
+    fan_count_per_label_vertex) where the last is the vertex of every label.
+    """
+    nc = faces.size
+    h1, h2, _, _ = _half_edge_pairs(faces)
+    cv = faces.reshape(-1)
+    # corners: origin of half-edge k is corner k; destination is the next corner
+    nxt = (np.arange(nc) // 3) * 3 + (np.arange(nc) % 3 + 1) % 3
+    o1, d1 = h1, nxt[h1]
+    o2, d2 = h2, nxt[h2]
+    match = cv[o1] == cv[o2]  # same direction (inconsistent) -> origins share a vertex
+    ra = np.concatenate([o1, d1])
+    rb = np.concatenate([np.where(match, o2, d2), np.where(match, d2, o2)])
+    graph = coo_matrix((np.ones(ra.size, dtype=np.int8), (ra, rb)), shape=(nc, nc))
+    _, labels = connected_components(graph, directed=False)
+    label_vertex = np.zeros(labels.max() + 1 if nc else 0, dtype=np.int64)
+    label_vertex[labels] = cv
+    return labels, cv, label_vertex
+
+
+def _face_cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    a = v[f[:, 0]]
+    return np.cross(v[f[:, 1]] - a, v[f[:, 2]] - a)
+
+
+# ----------------------------------------------------------------------------
+# topology queries
+# ----------------------------------------------------------------------------
+
+def unique_edges(faces: np.ndarray) -> np.ndarray:
+    """Unique undirected edges of a triangle mesh.
+
+    faces: (F, 3) int.  Returns (E, 2) int64, each row (a, b) with a < b, rows
+    unique and sorted lexicographically.
+    """
+    f = _as_faces(faces)
+    if f.shape[0] == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    _, _, key, n = _edge_keys(f)
+    k = np.unique(key)
+    return np.stack([k // n, k % n], axis=1).astype(np.int64)
+
+
+def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Number of faces using each undirected edge.
+
+    faces: (F, 3) int.  Returns (edges (E, 2) int64 as in :func:`unique_edges`,
+    counts (E,) int64).
+    """
+    f = _as_faces(faces)
+    if f.shape[0] == 0:
+        return np.zeros((0, 2), dtype=np.int64), np.zeros(0, dtype=np.int64)
+    _, _, key, n = _edge_keys(f)
+    k, c = np.unique(key, return_counts=True)
+    return np.stack([k // n, k % n], axis=1).astype(np.int64), c.astype(np.int64)
+
+
+def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
+    """Boundary loops of a manifold triangle mesh.
+
+    faces: (F, 3) int.  Returns a list of (L_i,) int64 arrays of vertex indices,
+    each an ordered closed loop (last vertex connects back to the first) running
+    in the direction the adjacent faces traverse their boundary edges.  Loops are
+    ordered by the position of their first boundary half-edge (smallest start
+    vertex first).  A closed mesh gives an empty list.
+    """
+    f = _as_faces(faces)
+    if f.shape[0] == 0:
+        return []
+    u, w, key, _ = _edge_keys(f)
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    bmask = cnt[inv] == 1
+    bu = u[bmask]
+    bw = w[bmask]
+    order = np.lexsort((bw, bu))
+    bu = bu[order].tolist()
+    bw = bw[order].tolist()
+    # undirected adjacency of boundary edges, each edge usable once
+    adj: dict[int, list[int]] = {}
+    for e, (a, b) in enumerate(zip(bu, bw)):
+        adj.setdefault(a, []).append(e)
+        adj.setdefault(b, []).append(e)
+    used = [False] * len(bu)
+    loops = []
+    for e0 in range(len(bu)):
+        if used[e0]:
+            continue
+        used[e0] = True
+        start = bu[e0]
+        loop = [start]
+        cur = bw[e0]
+        while cur != start:
+            loop.append(cur)
+            nxt_e = -1
+            for e in adj[cur]:
+                if not used[e]:
+                    nxt_e = e
+                    break
+            if nxt_e < 0:  # open chain: not a manifold boundary
+                break
+            used[nxt_e] = True
+            cur = bw[nxt_e] if bu[nxt_e] == cur else bu[nxt_e]
+        loops.append(np.asarray(loop, dtype=np.int64))
+    return loops
+
+
+# ----------------------------------------------------------------------------
+# geometry
+# ----------------------------------------------------------------------------
+
+def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Lengths (E,) in metres of the unique edges, in the order of :func:`unique_edges`.
+
+    vertices: (N, 3) float metres; faces: (F, 3) int.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    e = unique_edges(faces)
+    return np.linalg.norm(v[e[:, 1]] - v[e[:, 0]], axis=1)
+
+
+def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Face areas (F,) in m^2.  vertices: (N, 3) float metres; faces: (F, 3) int."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return 0.5 * np.linalg.norm(_face_cross(v, _as_faces(faces)), axis=1)
+
+
+def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit face normals (F, 3) following the right-hand rule on (a, b, c).
+
+    Degenerate faces get a zero vector.  vertices: (N, 3) metres; faces: (F, 3) int.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    c = _face_cross(v, _as_faces(faces))
+    nrm = np.linalg.norm(c, axis=1, keepdims=True)
+    return np.divide(c, nrm, out=np.zeros_like(c), where=nrm > 0)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (N, 3).
+
+    Vertices not used by any (non-degenerate) face get a zero vector.
+    vertices: (N, 3) metres; faces: (F, 3) int.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _as_faces(faces)
+    c = _face_cross(v, f)  # |c| = 2 * area: area weighting
+    acc = np.zeros((v.shape[0], 3))
+    for k in range(3):
+        for d in range(3):
+            acc[:, d] += np.bincount(f[:, k], weights=c[:, d], minlength=v.shape[0])
+    nrm = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.divide(acc, nrm, out=np.zeros_like(acc), where=nrm > 0)
+
+
+def aspect_ratios(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Aspect ratio (F,) = longest edge / shortest altitude (dimensionless).
+
+    Equilateral triangles give 2/sqrt(3) ~ 1.1547; degenerate faces give inf.
+    vertices: (N, 3) metres; faces: (F, 3) int.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _as_faces(faces)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    l2 = np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)], 1)
+    twice_area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    # shortest altitude = 2A / longest edge  ->  ratio = longest^2 / (2A)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = l2.max(1) / twice_area
+    r[~(twice_area > 0)] = np.inf
+    return r
+
+
+# ----------------------------------------------------------------------------
+# validation
+# ----------------------------------------------------------------------------
+
+def _check_arrays(vertices, faces, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """Shape/dtype/emptiness/finiteness/range checks; returns (V float64, F int64)."""
+    v = np.asarray(vertices)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise MeshError(f"{where}: vertices have shape {v.shape}; expected (N, 3)")
+    if not np.issubdtype(v.dtype, np.floating):
+        raise MeshError(f"{where}: vertices have dtype {v.dtype}; expected a float dtype")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise MeshError(f"{where}: faces have shape {f.shape}; expected (F, 3)")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise MeshError(f"{where}: faces have dtype {f.dtype}; expected an integer dtype")
+    if v.shape[0] == 0:
+        raise MeshError(f"{where}: mesh has 0 vertices; expected at least 3")
+    if f.shape[0] == 0:
+        raise MeshError(f"{where}: mesh has 0 faces; expected at least 1")
+    v = v.astype(np.float64, copy=False)
+    fin = np.isfinite(v).all(axis=1)
+    if not fin.all():
+        i = int(np.flatnonzero(~fin)[0])
+        raise MeshError(f"{where}: vertex {i} has non-finite coordinates {v[i].tolist()}; "
+                        f"expected finite values in metres")
+    bad = (f < 0) | (f >= v.shape[0])
+    if bad.any():
+        i = int(np.flatnonzero(bad.any(axis=1))[0])
+        raise MeshError(f"{where}: face {i} has vertex indices {f[i].tolist()} out of range; "
+                        f"expected 0 <= index < {v.shape[0]}")
+    return v, f.astype(np.int64, copy=False)
+
+
+def validate_mesh(vertices: np.ndarray, faces: np.ndarray, where: str,
+                  min_area: float = 1e-12) -> None:
+    """Check that (vertices, faces) is a clean, consistently oriented 2-manifold mesh.
+
+    vertices: (N, 3) float metres; faces: (F, 3) int; min_area in m^2.
+    Raises :class:`MeshError` (message starts with ``where``) at the first failing
+    check, in this order: shapes/dtypes, zero vertices or faces, non-finite vertex,
+    index out of range, face repeating a vertex, face area < min_area, edge used by
+    more than 2 faces, non-manifold ("bowtie") vertex, inconsistent orientation.
+    Boundaries and unreferenced vertices are allowed.
+    """
+    v, f = _check_arrays(vertices, faces, where)
+    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    if rep.any():
+        i = int(np.flatnonzero(rep)[0])
+        raise MeshError(f"{where}: face {i} {f[i].tolist()} repeats a vertex; "
+                        f"expected 3 distinct vertex indices")
+    area = 0.5 * np.linalg.norm(_face_cross(v, f), axis=1)
+    small = ~(area >= min_area)
+    if small.any():
+        i = int(np.flatnonzero(small)[0])
+        raise MeshError(f"{where}: face {i} {f[i].tolist()} has area {area[i]:.3e} m^2; "
+                        f"expected at least {min_area:.3e} m^2")
+    u, w, key, n = _edge_keys(f)
+    k, cnt = np.unique(key, return_counts=True)
+    over = cnt > 2
+    if over.any():
+        j = int(np.flatnonzero(over)[0])
+        a, b = int(k[j] // n), int(k[j] % n)
+        raise MeshError(f"{where}: edge ({a}, {b}) is used by {int(cnt[j])} faces; "
+                        f"expected at most 2 (non-manifold edge)")
+    labels, cv, label_vertex = _corner_fans(f)
+    fans = np.bincount(label_vertex, minlength=v.shape[0])
+    if (fans > 1).any():
+        i = int(np.flatnonzero(fans > 1)[0])
+        raise MeshError(f"{where}: vertex {i} is non-manifold: its faces form {int(fans[i])} "
+                        f"separate fans (bowtie); expected a single fan")
+    dkey = u * n + w
+    ds = np.sort(dkey)
+    dup = ds[1:] == ds[:-1]
+    if dup.any():
+        d = int(ds[1:][dup][0])
+        a, b = d // n, d % n
+        raise MeshError(f"{where}: interior edge ({min(a, b)}, {max(a, b)}) is traversed "
+                        f"{a}->{b} by both of its faces; expected opposite directions "
+                        f"(consistent orientation)")
+
+
+# ----------------------------------------------------------------------------
+# components and cleaning
+# ----------------------------------------------------------------------------
+
+def _face_components(f: np.ndarray) -> np.ndarray:
+    """Edge-connected component label of every face of f (F,3)."""
+    nf = f.shape[0]
+    h1, h2, _, _ = _half_edge_pairs(f)
+    g = coo_matrix((np.ones(h1.size, dtype=np.int8), (h1 // 3, h2 // 3)), shape=(nf, nf))
+    _, labels = connected_components(g, directed=False)
+    return labels
+
+
+def _compact(v: np.ndarray, f: np.ndarray):
+    used = np.unique(f)
+    remap = np.full(v.shape[0], -1, dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    return v[used].copy(), remap[f], used.astype(np.int64)
+
+
+def largest_component(vertices: np.ndarray, faces: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Keep the edge-connected component with the most faces (ties: lowest face index).
+
+    vertices: (N, 3) float metres; faces: (F, 3) int.  Returns (V' (N', 3) float64,
+    F' (F', 3) int64 indexing V', old_index (N',) int64 with V'[i] = vertices[old_index[i]]).
+    Unreferenced vertices are dropped; face order and orientation are kept.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = _as_faces(faces)
+    if f.shape[0] == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    labels = _face_components(f)
+    cnt = np.bincount(labels)
+    best = int(np.argmax(cnt))  # labels are numbered in order of first face
+    return _compact(v, f[labels == best])
+
+
+def clean_submesh(vertices: np.ndarray, faces: np.ndarray, where: str
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Turn a subset of faces cut from a manifold mesh into a clean manifold patch.
+
+    vertices: (N, 3) float metres (may be the full mesh's vertices); faces: (F, 3) int
+    (the subset).  Repeatedly removes: degenerate faces, faces on edges used by more
+    than 2 faces, all but the largest fan at non-manifold ("bowtie") vertices, and
+    faces with 2 or 3 boundary edges (ears / faces hanging by a vertex or edge),
+    until nothing changes; then keeps the largest component.  Returns (V' (N', 3),
+    F' (F', 3) int64, old_index (N',) int64).  The result passes :func:`validate_mesh`;
+    MeshError (starting with ``where``) if nothing usable is left.
+
+    Note: ear removal is repeated until stable, so strips only one triangle wide
+    are eroded away completely.
+    """
+    v, f = _check_arrays(vertices, faces, where)
+    rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    area = 0.5 * np.linalg.norm(_face_cross(v, f), axis=1)
+    f = f[~rep & (area >= 1e-12)]
+    for _ in range(10000):
+        if f.shape[0] == 0:
+            break
+        nf = f.shape[0]
+        remove = np.zeros(nf, dtype=bool)
+        _, _, key, _ = _edge_keys(f)
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        he_cnt = cnt[inv].reshape(nf, 3)
+        over = (he_cnt > 2).any(axis=1)
+        if over.any():
+            f = f[~over]
+            continue
+        # bowties: keep the fan with the most corners at every non-manifold vertex
+        labels, cv, label_vertex = _corner_fans(f)
+        fans = np.bincount(label_vertex, minlength=v.shape[0])
+        if (fans > 1).any():
+            size = np.bincount(labels)
+            nl = size.size
+            # best label per vertex: largest size, tie -> smallest label
+            order = np.lexsort((np.arange(nl), -size, label_vertex))
+            lv = label_vertex[order]
+            first = np.ones(nl, dtype=bool)
+            first[1:] = lv[1:] != lv[:-1]
+            best = np.full(v.shape[0], -1, dtype=np.int64)
+            best[lv[first]] = order[first]
+            bad_corner = (fans[cv] > 1) & (labels != best[cv])
+            remove |= bad_corner.reshape(nf, 3).any(axis=1)
+        nbnd = (he_cnt == 1).sum(axis=1)
+        ears = nbnd >= 2
+        if (remove | ears).all():
+            ears = nbnd >= 3  # would delete everything: keep ears of a tiny patch
+        remove |= ears
+        if not remove.any():
+            break
+        f = f[~remove]
+    if f.shape[0] == 0:
+        raise MeshError(f"{where}: no faces left after removing non-manifold and hanging "
+                        f"faces; expected a patch of at least one well-connected face")
+    v2, f2, old = largest_component(v, f)
+    validate_mesh(v2, f2, where)
+    return v2, f2, old
+
+
+# ----------------------------------------------------------------------------
+# closest points on the reference surface
+# ----------------------------------------------------------------------------
+
+def _closest_on_triangles(p, a, b, c):
+    """Closest points on triangles (a, b, c) to p; all (..., 3).  Ericson's regions."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = (ab * ap).sum(-1)
+    d2 = (ac * ap).sum(-1)
+    bp = p - b
+    d3 = (ab * bp).sum(-1)
+    d4 = (ac * bp).sum(-1)
+    cp = p - c
+    d5 = (ab * cp).sum(-1)
+    d6 = (ac * cp).sum(-1)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = va + vb + vc
+        den = np.where(den != 0, den, 1.0)
+        sv = vb / den
+        sw = vc / den
+        res = a + ab * sv[..., None] + ac * sw[..., None]
+        # edge BC
+        t1 = d4 - d3
+        t2 = d5 - d6
+        m = (va <= 0) & (t1 >= 0) & (t2 >= 0)
+        t = t1 / np.where(t1 + t2 != 0, t1 + t2, 1.0)
+        res = np.where(m[..., None], b + (c - b) * t[..., None], res)
+        # edge AC
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        t = d2 / np.where(d2 - d6 != 0, d2 - d6, 1.0)
+        res = np.where(m[..., None], a + ac * t[..., None], res)
+        # vertex C
+        m = (d6 >= 0) & (d5 <= d6)
+        res = np.where(m[..., None], c, res)
+        # edge AB
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        t = d1 / np.where(d1 - d3 != 0, d1 - d3, 1.0)
+        res = np.where(m[..., None], a + ab * t[..., None], res)
+        # vertex B
+        m = (d3 >= 0) & (d4 <= d3)
+        res = np.where(m[..., None], b, res)
+        # vertex A
+        m = (d1 <= 0) & (d2 <= 0)
+        res = np.where(m[..., None], a, res)
+    return res
+
+
+def _closest_on_segments(p, a, b):
+    """Closest points on segments [a, b] to p; all (..., 3)."""
+    ab = b - a
+    den = (ab * ab).sum(-1)
+    t = ((p - a) * ab).sum(-1) / np.where(den > 0, den, 1.0)
+    t = np.clip(t, 0.0, 1.0)
+    return a + ab * t[..., None]
+
+
+class _NearestPrimitive:
+    """Exact nearest point on a set of primitives (triangles or segments).
+
+    Candidates come from a KD-tree on primitive centres; the candidate count is
+    grown until the bound  dist >= |q - centre| - radius_max  proves the best one.
+    """
+
+    def __init__(self, corners: list[np.ndarray]):
+        self.corners = corners
+        cen = sum(corners) / len(corners)
+        self.radius = float(max(np.linalg.norm(c - cen, axis=1).max() for c in corners))
+        self.tree = cKDTree(cen)
+        self.n = cen.shape[0]
+
+    def project(self, pts: np.ndarray) -> np.ndarray:
+        out = np.empty_like(pts)
+        pending = np.arange(pts.shape[0])
+        k = min(8, self.n)
+        budget = 400_000  # candidate evaluations per chunk
+        while pending.size:
+            still = []
+            step = max(1, budget // k)
+            for s in range(0, pending.size, step):
+                idx = pending[s:s + step]
+                q = pts[idx]
+                dk, ik = self.tree.query(q, k=k)
+                if k == 1:
+                    dk, ik = dk[:, None], ik[:, None]
+                cs = [c[ik] for c in self.corners]
+                qq = np.broadcast_to(q[:, None, :], cs[0].shape)
+                if len(cs) == 3:
+                    cp = _closest_on_triangles(qq, *cs)
+                else:
+                    cp = _closest_on_segments(qq, *cs)
+                d = np.linalg.norm(cp - qq, axis=-1)
+                j = np.argmin(d, axis=1)
+                r = np.arange(idx.size)
+                best = d[r, j]
+                out[idx] = cp[r, j]
+                ok = (k >= self.n) | (dk[:, -1] - self.radius >= best)
+                still.append(idx[~ok])
+            pending = np.concatenate(still) if still else pending[:0]
+            k = min(self.n, k * 4)
+        return out
+
+
+# ----------------------------------------------------------------------------
+# isotropic remeshing
+# ----------------------------------------------------------------------------
+
+def _tri_cross(p0, p1, p2):
+    ux, uy, uz = p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]
+    vx, vy, vz = p2[0] - p0[0], p2[1] - p0[1], p2[2] - p0[2]
+    return uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+
+
+def _d2(p, q):
+    dx, dy, dz = p[0] - q[0], p[1] - q[1], p[2] - q[2]
+    return dx * dx + dy * dy + dz * dz
+
+
+def _tri_aspect(p0, p1, p2):
+    """(cross vector, aspect ratio) of a triangle given as 3-sequences."""
+    n = _tri_cross(p0, p1, p2)
+    tw = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    l2 = max(_d2(p0, p1), _d2(p1, p2), _d2(p2, p0))
+    return n, (l2 / tw if tw > 0 else math.inf), tw
+
+
+class _Remesher:
+    """Editable triangle mesh: faces as lists (None when deleted), vertex->face sets."""
+
+    COS_MIN = 0.5  # min cosine between a face normal before and after an operation
+
+    def __init__(self, v: np.ndarray, f: np.ndarray, loops: list[np.ndarray]):
+        self.P = v.tolist()
+        self.F = f.tolist()
+        nv = len(self.P)
+        self.vf = [set() for _ in range(nv)]
+        for i, (a, b, c) in enumerate(self.F):
+            self.vf[a].add(i)
+            self.vf[b].add(i)
+            self.vf[c].add(i)
+        self.vloop = [-1] * nv
+        for li, lp in enumerate(loops):
+            for x in lp.tolist():
+                self.vloop[x] = li
+        self.vb = [x >= 0 for x in self.vloop]
+
+    # -- array views --------------------------------------------------------
+    def arrays(self):
+        fl = [x for x in self.F if x is not None]
+        return np.asarray(self.P, dtype=np.float64), np.asarray(fl, dtype=np.int64).reshape(-1, 3)
+
+    def compact_faces(self):
+        self.F = [x for x in self.F if x is not None]
+        vf = [set() for _ in range(len(self.P))]
+        for i, (a, b, c) in enumerate(self.F):
+            vf[a].add(i)
+            vf[b].add(i)
+            vf[c].add(i)
+        self.vf = vf
+
+    def _valence(self, v):
+        return len(self.vf[v]) + (1 if self.vb[v] else 0)
+
+    # -- split ----------------------------------------------------------------
+    def split_long(self, hi: float) -> int:
+        hi2 = hi * hi
+        P, F, vf, vb, vloop = self.P, self.F, self.vf, self.vb, self.vloop
+        pv, fa = self.arrays()
+        e = unique_edges(fa)
+        l2 = ((pv[e[:, 0]] - pv[e[:, 1]]) ** 2).sum(1)
+        stack = [tuple(x) for x in e[l2 > hi2].tolist()]
+        nsplit = 0
+        while stack:
+            a, b = stack.pop()
+            fs = vf[a] & vf[b]
+            if not fs:
+                continue
+            pa, pb = P[a], P[b]
+            if _d2(pa, pb) <= hi2:
+                continue
+            m = len(P)
+            P.append([(pa[0] + pb[0]) * 0.5, (pa[1] + pb[1]) * 0.5, (pa[2] + pb[2]) * 0.5])
+            bnd = len(fs) == 1
+            vb.append(bnd)
+            vloop.append(vloop[a] if bnd else -1)
+            vf.append(set())
+            for fi in fs:
+                x, y, z = F[fi]
+                if (x == a and y == b) or (x == b and y == a):
+                    u, w, c = x, y, z
+                elif (y == a and z == b) or (y == b and z == a):
+                    u, w, c = y, z, x
+                else:
+                    u, w, c = z, x, y
+                F[fi] = [u, m, c]
+                g = len(F)
+                F.append([m, w, c])
+                vf[w].discard(fi)
+                vf[w].add(g)
+                vf[m].add(fi)
+                vf[m].add(g)
+                vf[c].add(g)
+                if _d2(P[m], P[c]) > hi2:
+                    stack.append((m, c))
+            if _d2(P[m], pa) > hi2:
+                stack.append((a, m))
+                stack.append((m, b))
+            nsplit += 1
+        return nsplit
+
+    # -- collapse -------------------------------------------------------------
+    def try_collapse(self, a: int, b: int, hi2: float, aspect_cap: float) -> bool:
+        P, F, vf, vb = self.P, self.F, self.vf, self.vb
+        fa, fb = vf[a], vf[b]
+        fs = fa & fb
+        nf = len(fs)
+        if nf == 0 or nf > 2:
+            return False
+        if nf == 1:
+            if not (vb[a] and vb[b]):
+                return False
+            pa, pb = P[a], P[b]
+            p = [(pa[0] + pb[0]) * 0.5, (pa[1] + pb[1]) * 0.5, (pa[2] + pb[2]) * 0.5]
+        else:
+            if vb[a] and vb[b]:
+                return False  # would pinch the boundary into a non-manifold vertex
+            if vb[b]:
+                a, b = b, a
+                fa, fb = fb, fa
+            if vb[a]:
+                p = list(P[a])  # never move a boundary vertex inwards
+            else:
+                pa, pb = P[a], P[b]
+                p = [(pa[0] + pb[0]) * 0.5, (pa[1] + pb[1]) * 0.5, (pa[2] + pb[2]) * 0.5]
+        opp = set()
+        for fi in fs:
+            opp.update(F[fi])
+        opp.discard(a)
+        opp.discard(b)
+        na = set()
+        for fi in fa:
+            na.update(F[fi])
+        nb = set()
+        for fi in fb:
+            nb.update(F[fi])
+        na.discard(a)
+        na.discard(b)
+        nb.discard(a)
+        nb.discard(b)
+        if (na & nb) != opp:
+            return False  # link condition (vertices)
+        if nf == 2:
+            c, d = opp
+            if vf[c] & vf[d]:
+                return False  # link condition (edge c-d)
+        for x in na | nb:
+            if _d2(p, P[x]) > hi2:
+                return False
+        rest = (fa | fb) - fs
+        if not rest:
+            return False
+        cos_min = self.COS_MIN
+        for fi in rest:
+            tri = F[fi]
+            q = [P[x] for x in tri]
+            n0 = _tri_cross(q[0], q[1], q[2])
+            q = [p if (x == a or x == b) else P[x] for x in tri]
+            n1, asp, tw = _tri_aspect(q[0], q[1], q[2])
+            dot = n0[0] * n1[0] + n0[1] * n1[1] + n0[2] * n1[2]
+            t0 = math.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2])
+            if tw <= 0 or dot <= cos_min * t0 * tw:
+                return False
+            if asp > aspect_cap:
+                l2 = max(_d2(P[tri[0]], P[tri[1]]), _d2(P[tri[1]], P[tri[2]]),
+                         _d2(P[tri[2]], P[tri[0]]))
+                if asp > l2 / t0:
+                    return False  # would create a worse sliver
+        # perform: remove faces on the edge, rename b -> a
+        for fi in fs:
+            for x in F[fi]:
+                vf[x].discard(fi)
+            F[fi] = None
+        for fi in vf[b]:
+            tri = F[fi]
+            tri[tri.index(b)] = a
+            fa.add(fi)
+        vf[b] = set()
+        P[a] = p
+        return True
+
+    def collapse_short(self, lo: float, hi: float, aspect_cap: float) -> int:
+        lo2, hi2 = lo * lo, hi * hi
+        total = 0
+        for _ in range(4):
+            pv, fa = self.arrays()
+            e = unique_edges(fa)
+            l2 = ((pv[e[:, 0]] - pv[e[:, 1]]) ** 2).sum(1)
+            sel = np.flatnonzero(l2 < lo2)
+            sel = sel[np.argsort(l2[sel], kind="stable")]
+            n = 0
+            P, vf = self.P, self.vf
+            for a, b in e[sel].tolist():
+                if not vf[a] or not vf[b]:
+                    continue
+                if _d2(P[a], P[b]) >= lo2:
+                    continue
+                if self.try_collapse(a, b, hi2, aspect_cap):
+                    n += 1
+            total += n
+            if n == 0:
+                break
+        return total
+
+    # -- flip -----------------------------------------------------------------
+    def _flip_setup(self, a, b):
+        F, vf = self.F, self.vf
+        fs = vf[a] & vf[b]
+        if len(fs) != 2:
+            return None
+        f, g = fs
+        t = F[f]
+        i = t.index(a)
+        if t[(i + 1) % 3] != b:
+            f, g = g, f
+            t = F[f]
+            i = t.index(a)
+        c = t[(i + 2) % 3]
+        tg = F[g]
+        j = tg.index(b)
+        if tg[(j + 1) % 3] != a:
+            return None  # inconsistent orientation (should not happen)
+        d = tg[(j + 2) % 3]
+        if c == d or (vf[c] & vf[d]):
+            return None
+        return f, g, c, d
+
+    def _flip_geometry(self, a, b, c, d):
+        """(ok, old_max_aspect, new_max_aspect) for flipping (a,b) -> (c,d)."""
+        P = self.P
+        pa, pb, pc, pd = P[a], P[b], P[c], P[d]
+        o1, oa1, ot1 = _tri_aspect(pa, pb, pc)
+        o2, oa2, ot2 = _tri_aspect(pb, pa, pd)
+        n1, na1, nt1 = _tri_aspect(pa, pd, pc)
+        n2, na2, nt2 = _tri_aspect(pd, pb, pc)
+        if nt1 <= 0 or nt2 <= 0 or ot1 <= 0 or ot2 <= 0:
+            return False, 0.0, 0.0
+        cm = self.COS_MIN
+        for n, tn in ((n1, nt1), (n2, nt2)):
+            for o, to in ((o1, ot1), (o2, ot2)):
+                if n[0] * o[0] + n[1] * o[1] + n[2] * o[2] <= cm * tn * to:
+                    return False, 0.0, 0.0
+        if n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2] <= cm * nt1 * nt2:
+            return False, 0.0, 0.0
+        return True, max(oa1, oa2), max(na1, na2)
+
+    def _do_flip(self, a, b, f, g, c, d):
+        F, vf = self.F, self.vf
+        F[f] = [a, d, c]
+        F[g] = [d, b, c]
+        vf[b].discard(f)
+        vf[a].discard(g)
+        vf[d].add(f)
+        vf[c].add(g)
+
+    def _flip_valence_ok(self, a, b):
+        # after the flip a and b lose a face: keep interior >= 3 faces, boundary >= 2
+        vf, vb = self.vf, self.vb
+        for x in (a, b):
+            if len(vf[x]) - 1 < (2 if vb[x] else 3):
+                return False
+        return True
+
+    def flip_valence(self, aspect_cap: float) -> int:
+        pv, fa = self.arrays()
+        e = unique_edges(fa)
+        vb = self.vb
+        nflip = 0
+        for a, b in e.tolist():
+            s = self._flip_setup(a, b)
+            if s is None:
+                continue
+            f, g, c, d = s
+            if not self._flip_valence_ok(a, b):
+                continue
+            va, vbb, vc, vd = (self._valence(x) for x in (a, b, c, d))
+            ta, tb, tc, td = (4 if vb[x] else 6 for x in (a, b, c, d))
+            before = abs(va - ta) + abs(vbb - tb) + abs(vc - tc) + abs(vd - td)
+            after = abs(va - 1 - ta) + abs(vbb - 1 - tb) + abs(vc + 1 - tc) + abs(vd + 1 - td)
+            if after >= before:
+                continue
+            ok, old_a, new_a = self._flip_geometry(a, b, c, d)
+            if not ok or new_a > max(old_a, aspect_cap):
+                continue
+            self._do_flip(a, b, f, g, c, d)
+            nflip += 1
+        return nflip
+
+    # -- relaxation + projection -------------------------------------------
+    def relax_and_project(self, surf: _NearestPrimitive, loops: list[_NearestPrimitive],
+                          relax: bool = True):
+        pv, fa = self.arrays()
+        nv = pv.shape[0]
+        used = np.zeros(nv, dtype=bool)
+        used[fa.ravel()] = True
+        e, cnt = edge_face_counts(fa)
+        isb = np.zeros(nv, dtype=bool)
+        be = e[cnt == 1]
+        isb[be.ravel()] = True
+        self.vb = isb.tolist()
+        new = pv.copy()
+        if relax:
+            def nbr_mean(edges):
+                s = np.zeros((nv, 3))
+                for d in range(3):
+                    s[:, d] = (np.bincount(edges[:, 0], weights=pv[edges[:, 1], d], minlength=nv)
+                               + np.bincount(edges[:, 1], weights=pv[edges[:, 0], d], minlength=nv))
+                deg = np.bincount(edges.ravel(), minlength=nv).astype(np.float64)
+                return s / np.maximum(deg, 1)[:, None], deg
+            q, deg = nbr_mean(e)
+            vn = vertex_normals(pv, fa)
+            dlt = q - pv
+            dlt -= vn * (dlt * vn).sum(1, keepdims=True)
+            inner = used & ~isb & (deg > 0)
+            new[inner] = pv[inner] + dlt[inner]
+            qb, degb = nbr_mean(be)
+            bm = isb & (degb == 2)
+            new[bm] = qb[bm]
+        inner = np.flatnonzero(used & ~isb)
+        if inner.size:
+            new[inner] = surf.project(new[inner])
+        vloop = np.asarray(self.vloop, dtype=np.int64)
+        bidx = np.flatnonzero(used & isb)
+        for li, lp in enumerate(loops):
+            sel = bidx[vloop[bidx] == li]
+            if sel.size:
+                new[sel] = lp.project(new[sel])
+        self.P = new.tolist()
+
+    # -- final quality pass -----------------------------------------------
+    def fix_slivers(self, max_aspect: float, hi2: float) -> int:
+        total = 0
+        for _ in range(20):
+            pv, fa = self.arrays()
+            fids = [i for i, x in enumerate(self.F) if x is not None]
+            asp = aspect_ratios(pv, fa)
+            bad = np.flatnonzero(asp > max_aspect)
+            if bad.size == 0:
+                break
+            bad = bad[np.argsort(-asp[bad])]
+            changed = 0
+            P, F = self.P, self.F
+            for k in bad.tolist():
+                fi = fids[k]
+                tri = F[fi]
+                if tri is None:
+                    continue
+                q = [P[x] for x in tri]
+                _, asp_now, _ = _tri_aspect(q[0], q[1], q[2])
+                if asp_now <= max_aspect:
+                    continue
+                edges = sorted(((_d2(q[i], q[(i + 1) % 3]), tri[i], tri[(i + 1) % 3])
+                                for i in range(3)))
+                _, u, w = edges[-1]
+                s = self._flip_setup(u, w)
+                if s is not None and self._flip_valence_ok(u, w):
+                    f, g, c, d = s
+                    ok, old_a, new_a = self._flip_geometry(u, w, c, d)
+                    if ok and new_a < old_a:
+                        self._do_flip(u, w, f, g, c, d)
+                        changed += 1
+                        continue
+                for _, u, w in edges:
+                    if self.try_collapse(u, w, hi2, max_aspect):
+                        changed += 1
+                        break
+            total += changed
+            if changed == 0:
+                break
+        return total
+
+
+def remesh_isotropic(vertices: np.ndarray, faces: np.ndarray, target_edge: float,
+                     iterations: int = 8, where: str = "mesh"
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Isotropic remeshing (Botsch & Kobbelt 2004) of a manifold triangle mesh, open or closed.
+
+    vertices: (N, 3) float metres; faces: (F, 3) int; target_edge: desired edge
+    length L in metres.  Each iteration splits edges > 4/3 L, collapses edges
+    < 4/5 L (link condition, no new edge > 4/3 L, no normal flips, boundary vertices
+    only collapse along the boundary), flips edges towards valence 6 (interior) / 4
+    (boundary), relaxes tangentially (boundary vertices along the boundary) and
+    projects onto the original surface (interior vertices onto its triangles,
+    boundary vertices onto their original boundary polyline).  A final pass removes
+    triangles with aspect ratio > 10 where possible.
+
+    The input is checked with :func:`validate_mesh` (errors start with ``where``).
+    Returns (V (N', 3) float64, F (F', 3) int64); orientation and the number of
+    boundary loops are preserved, unreferenced input vertices are dropped.
+    """
+    validate_mesh(vertices, faces, where)
+    try:
+        L = float(target_edge)
+    except (TypeError, ValueError):
+        raise MeshError(f"{where}: target_edge {target_edge!r} is not a number; "
+                        f"expected a positive length in metres") from None
+    if not (math.isfinite(L) and L > 0):
+        raise MeshError(f"{where}: target_edge is {target_edge!r}; expected a positive "
+                        f"finite length in metres")
+    if int(iterations) != iterations or iterations < 0:
+        raise MeshError(f"{where}: iterations is {iterations!r}; expected an integer >= 0")
+    v0, f0, _ = _compact(np.asarray(vertices, dtype=np.float64), _as_faces(faces))
+    loops = boundary_loops(f0)
+    surf = _NearestPrimitive([v0[f0[:, 0]], v0[f0[:, 1]], v0[f0[:, 2]]])
+    loop_proj = [_NearestPrimitive([v0[lp], v0[np.roll(lp, -1)]]) for lp in loops]
+
+    hi = 4.0 / 3.0 * L
+    lo = 4.0 / 5.0 * L
+    aspect_cap = 6.0
+    m = _Remesher(v0, f0, loops)
+    for _ in range(int(iterations)):
+        m.split_long(hi)
+        m.collapse_short(lo, hi, aspect_cap)
+        m.compact_faces()
+        m.flip_valence(aspect_cap)
+        m.relax_and_project(surf, loop_proj)
+    for _ in range(3):
+        if m.fix_slivers(6.0, hi * hi) == 0:
+            break
+        m.relax_and_project(surf, loop_proj, relax=False)
+    pv, fa = m.arrays()
+    v_out, f_out, _ = _compact(pv, fa)
+    validate_mesh(v_out, f_out, f"{where} (remeshed)")
+    if len(boundary_loops(f_out)) != len(loops):
+        raise MeshError(f"{where}: remeshing changed the number of boundary loops from "
+                        f"{len(loops)} to {len(boundary_loops(f_out))}; expected it unchanged")
+    return v_out, f_out.astype(np.int64)

@@ -1,0 +1,41 @@
+"""Per-frame health metrics of a cloth sequence: NaN, speed, penetration, stretch."""
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import TriangleMeshQuery
+
+
+def frame_metrics(x_prev: np.ndarray, x: np.ndarray, dt: float, edges: np.ndarray, rest_lengths: np.ndarray,
+                  body_vertices: np.ndarray, body_faces: np.ndarray) -> dict:
+    """Metrics of one garment at one frame.
+
+    x_prev, x (N,3) m; dt s; edges (E,2) with rest_lengths (E,) m; body mesh in the same
+    frame. Returns any_nan, max_speed (m/s), penetration_fraction (share of cloth vertices
+    strictly inside the body, by signed distance to its triangles), penetration_depth_max
+    (m) and stretch_max (largest edge length over rest length).
+    """
+    finite = np.isfinite(x).all()
+    if not finite:
+        return {"any_nan": True, "max_speed": float("inf"), "penetration_fraction": 1.0,
+                "penetration_depth_max": float("inf"), "stretch_max": float("inf")}
+    speed = float(np.linalg.norm(x - x_prev, axis=1).max() / dt)
+    sd, _ = TriangleMeshQuery(body_vertices, body_faces).signed_distance(x)
+    inside = sd < 0
+    ratio = np.linalg.norm(x[edges[:, 1]] - x[edges[:, 0]], axis=1) / rest_lengths
+    return {"any_nan": False, "max_speed": speed, "penetration_fraction": float(inside.mean()),
+            "penetration_depth_max": float(max(0.0, -sd.min())), "stretch_max": float(ratio.max())}
+
+
+def summarise(per_frame: list[dict]) -> dict:
+    """Sequence summary: any_nan, max_speed, penetration_fraction_max, stretch_max."""
+    if not per_frame:
+        return {"any_nan": False, "max_speed": 0.0, "penetration_fraction_max": 0.0,
+                "penetration_depth_max": 0.0, "stretch_max": 1.0}
+    return {
+        "any_nan": any(m["any_nan"] for m in per_frame),
+        "max_speed": max(m["max_speed"] for m in per_frame),
+        "penetration_fraction_max": max(m["penetration_fraction"] for m in per_frame),
+        "penetration_depth_max": max(m["penetration_depth_max"] for m in per_frame),
+        "stretch_max": max(m["stretch_max"] for m in per_frame),
+    }

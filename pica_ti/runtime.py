@@ -1,0 +1,87 @@
+"""The one place Taichi is initialised.
+
+The backend and the floating-point precision come from one setting: the arguments of
+:func:`init`, falling back to the environment variables ``PICA_TI_ARCH`` (``cpu`` default,
+``cuda``, ``vulkan``) and ``PICA_TI_PRECISION`` (``f32`` default, ``f64`` for gradient
+checks). Kernels ask :func:`real` for their float type and call :func:`ensure` first.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .errors import PicaError
+
+ARCHS = ("cpu", "cuda", "vulkan")
+PRECISIONS = ("f32", "f64")
+ENV_ARCH = "PICA_TI_ARCH"
+ENV_PRECISION = "PICA_TI_PRECISION"
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """What Taichi was initialised with."""
+
+    arch: str
+    precision: str
+
+    @property
+    def torch_dtype(self) -> torch.dtype:
+        return torch.float64 if self.precision == "f64" else torch.float32
+
+    @property
+    def numpy_dtype(self) -> type:
+        return np.float64 if self.precision == "f64" else np.float32
+
+
+_current: RuntimeConfig | None = None
+
+
+def _resolve(arch: str | None, precision: str | None) -> RuntimeConfig:
+    arch = (arch or os.environ.get(ENV_ARCH) or "cpu").lower()
+    precision = (precision or os.environ.get(ENV_PRECISION) or "f32").lower()
+    if arch not in ARCHS:
+        raise PicaError(f"Taichi backend {arch!r} (argument arch or ${ENV_ARCH}) is not one of {ARCHS}")
+    if precision not in PRECISIONS:
+        raise PicaError(
+            f"precision {precision!r} (argument precision or ${ENV_PRECISION}) is not one of {PRECISIONS}"
+        )
+    return RuntimeConfig(arch, precision)
+
+
+def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig:
+    """Initialise Taichi (idempotent); re-initialises only when the setting changes.
+
+    Re-initialising invalidates every Taichi field allocated before, so library code calls
+    :func:`ensure` and only programs and tests call :func:`init` with explicit values.
+    """
+    global _current
+    import taichi as ti
+
+    cfg = _resolve(arch, precision)
+    if _current == cfg:
+        return cfg
+    ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[cfg.arch]
+    ti_float = ti.f64 if cfg.precision == "f64" else ti.f32
+    # cpu_max_num_threads left at default: Taichi uses every core, which is what we want.
+    ti.init(arch=ti_arch, default_fp=ti_float, default_ip=ti.i32, log_level=ti.WARN, offline_cache=True)
+    got = ti.lang.impl.current_cfg().arch
+    if got != ti_arch:
+        raise PicaError(f"Taichi backend {cfg.arch!r} was asked for but is not available here (got {got})")
+    _current = cfg
+    return cfg
+
+
+def ensure() -> RuntimeConfig:
+    """Return the active configuration, initialising from the environment if needed."""
+    return _current if _current is not None else init()
+
+
+def real():
+    """The Taichi float type of the active precision."""
+    import taichi as ti
+
+    return ti.f64 if ensure().precision == "f64" else ti.f32

@@ -1,0 +1,336 @@
+"""Scene files (YAML): load, validate, and build only what the scene declares.
+
+Every error names the scene file and the key path (``garments[0].material.density``) and
+says what was expected. Relative paths in a scene are relative to the scene file.
+See README "Scene files" for the schema.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from .errors import PicaError, SceneError
+
+_MISSING = object()
+SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def _type_name(v) -> str:
+    return type(v).__name__
+
+
+class _Reader:
+    """Typed access to one mapping of the scene, with errors naming file and key path."""
+
+    def __init__(self, data, file: str, path: str, allowed: tuple[str, ...]):
+        self.file, self.path = file, path
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise SceneError(f"{file}: {path or 'top level'}: expected a mapping, got {_type_name(data)}")
+        for k in data:
+            if k not in allowed:
+                raise SceneError(f"{file}: unknown key {self.key(k)!r} (expected one of: {', '.join(allowed)})")
+        self.data = data
+
+    def key(self, k) -> str:
+        return f"{self.path}.{k}" if self.path else str(k)
+
+    def err(self, k, msg) -> SceneError:
+        return SceneError(f"{self.file}: {self.key(k)}: {msg}")
+
+    def has(self, k) -> bool:
+        return k in self.data
+
+    def raw(self, k, default=_MISSING):
+        if k not in self.data:
+            if default is _MISSING:
+                raise self.err(k, "is required")
+            return default
+        return self.data[k]
+
+    def number(self, k, default=_MISSING, minimum=None, exclusive=False, maximum=None) -> float:
+        v = self.raw(k, default)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise self.err(k, f"expected a finite number, got {v!r}")
+        if minimum is not None and (v <= minimum if exclusive else v < minimum):
+            raise self.err(k, f"expected a number {'>' if exclusive else '>='} {minimum}, got {v!r}")
+        if maximum is not None and v > maximum:
+            raise self.err(k, f"expected a number <= {maximum}, got {v!r}")
+        return float(v)
+
+    def integer(self, k, default=_MISSING, minimum=None) -> int:
+        v = self.raw(k, default)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.err(k, f"expected an integer, got {v!r}")
+        if minimum is not None and v < minimum:
+            raise self.err(k, f"expected an integer >= {minimum}, got {v!r}")
+        return int(v)
+
+    def string(self, k, default=_MISSING, choices=None) -> str:
+        v = self.raw(k, default)
+        if not isinstance(v, str):
+            raise self.err(k, f"expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.err(k, f"{v!r} is not one of: {', '.join(choices)}")
+        return v
+
+    def mapping(self, k) -> dict:
+        v = self.raw(k, {})
+        if v is None:
+            return {}
+        if not isinstance(v, dict):
+            raise self.err(k, f"expected a mapping, got {_type_name(v)}")
+        return v
+
+    def file_path(self, k, base: Path, suffixes: tuple[str, ...]) -> Path:
+        p = Path(self.string(k))
+        p = p if p.is_absolute() else (base / p)
+        if p.suffix.lower() not in suffixes:
+            raise self.err(k, f"{str(p)!r} must end in one of {', '.join(suffixes)}")
+        if not p.is_file():
+            raise self.err(k, f"file {str(p)!r} does not exist")
+        return p
+
+
+@dataclass
+class GarmentSpec:
+    name: str
+    template: str | None
+    params: dict
+    mesh: Path | None
+    pins: object
+    edge_length: float | None
+    material: "object"
+    where: str
+
+
+@dataclass
+class Scene:
+    """A validated scene. Build the heavy parts with :meth:`build_body`,
+    :meth:`build_garments`, :meth:`build_motion`, :meth:`build_cameras`."""
+
+    file: str
+    name: str
+    body: dict
+    garments: list[GarmentSpec]
+    motion: dict
+    fps: float
+    frames: int
+    stepper: str
+    substeps: int | str
+    cameras: dict
+    output: dict
+    _body_model: object = field(default=None, repr=False)
+
+    # ------------------------------------------------------------------ builders
+    def build_body(self):
+        """The BodyModel the scene declares (cached per process)."""
+        from .body import load_anny, load_body_file
+
+        if self._body_model is None:
+            if self.body["mesh"] is not None:
+                self._body_model = load_body_file(self.body["mesh"], where=f"{self.file}: body.mesh")
+            else:
+                self._body_model = load_anny(self.body["phenotype"], self.body["topology"],
+                                             where=f"{self.file}: body")
+        return self._body_model
+
+    def build_garments(self) -> list:
+        """The garments the scene declares (an empty list allocates no cloth at all)."""
+        from .garment import load_garment_mesh, make_template
+
+        body = self.build_body()
+        out = []
+        for g in self.garments:
+            if g.mesh is not None:
+                out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where))
+            else:
+                out.append(make_template(g.template, body, g.params, g.material, g.name,
+                                         phenotype=self.body["phenotype"], where=g.where))
+        return out
+
+    def build_motion(self, frames: int | None = None):
+        """The scene's Motion at the scene's fps, ``frames`` frames (default: the scene's)."""
+        from .motion import Motion, make_motion
+
+        body = self.build_body()
+        n = frames or self.frames
+        m = self.motion
+        if m["file"] is not None:
+            mo = Motion.load(m["file"], expected_bone_names=body.bone_names)
+            if abs(mo.fps - self.fps) > 1e-9:
+                mo = mo.resampled(self.fps)
+            if mo.frames < n:
+                raise SceneError(f"{self.file}: motion.file {str(m['file'])!r} has {mo.frames} frames at "
+                                 f"{self.fps} fps, the scene needs {n}")
+            return mo
+        return make_motion(m["name"], frames=n, fps=self.fps, speed=m["speed"], bone_names=body.bone_names,
+                           **m["params"])
+
+    def build_cameras(self) -> list:
+        """The cameras the scene declares (an empty list if none)."""
+        from .cameras import Camera, ring_cameras
+
+        c = self.cameras
+        if not c:
+            return []
+        if "ring" in c:
+            r = c["ring"]
+            return ring_cameras(r["count"], r["radius"], r["elevation"], r["target"], r["width"], r["height"], r["fov"])
+        return [Camera(**v) for v in c["views"]]
+
+
+def _parse_cameras(r: _Reader, file: str) -> dict:
+    if not r.has("cameras"):
+        return {}
+    c = _Reader(r.raw("cameras"), file, "cameras", ("ring", "views"))
+    if c.has("ring") == c.has("views"):
+        raise SceneError(f"{file}: cameras: give exactly one of 'ring' or 'views'")
+    if c.has("ring"):
+        g = _Reader(c.raw("ring"), file, "cameras.ring", ("count", "radius", "elevation", "target", "width",
+                                                              "height", "fov"))
+        tgt = g.raw("target", [0.0, 1.0, 0.0])
+        if not (isinstance(tgt, list) and len(tgt) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in tgt)):
+            raise g.err("target", f"expected a list of 3 numbers (metres), got {tgt!r}")
+        return {"ring": dict(count=g.integer("count", 8, 1), radius=g.number("radius", 3.0, 0, True),
+                             elevation=g.number("elevation", 1.0), target=tuple(float(x) for x in tgt),
+                             width=g.integer("width", 256, 1), height=g.integer("height", 256, 1),
+                             fov=g.number("fov", 40.0, 0, True, 179.0))}
+    views = c.raw("views")
+    if not isinstance(views, list) or not views:
+        raise c.err("views", "expected a non-empty list of cameras")
+    from .cameras import Camera
+
+    out = []
+    for i, v in enumerate(views):
+        w = f"cameras.views[{i}]"
+        g = _Reader(v, file, w, ("K", "R", "t", "width", "height"))
+        arrs = {}
+        for k, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))):
+            try:
+                a = np.asarray(g.raw(k), dtype=np.float64)
+            except (TypeError, ValueError):
+                raise g.err(k, f"expected a numeric array of shape {shape}") from None
+            if a.shape != shape:
+                raise g.err(k, f"expected shape {shape}, got {a.shape}")
+            arrs[k] = a
+        cam = dict(K=arrs["K"], R=arrs["R"], t=arrs["t"], width=g.integer("width", minimum=1),
+                   height=g.integer("height", minimum=1))
+        Camera(**cam).validate(f"{file}: {w}")
+        out.append(cam)
+    return {"views": out}
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene file; a bare name (``default``) means ``scenes/NAME.yaml``."""
+    from .body import ANNY_TOPOLOGIES
+    from .cloth import STEPPERS
+    from .garment import TEMPLATES, Material
+    from .motion import MOTION_NAMES
+
+    p = Path(path)
+    if not p.suffix and not p.exists():
+        p = SCENE_DIR / f"{path}.yaml"
+    file = str(p)
+    if not p.is_file():
+        raise SceneError(f"scene file {file!r} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise SceneError(f"{file}: not valid YAML ({e})") from None
+    base = p.resolve().parent
+    top = _Reader(data, file, "", ("name", "description", "body", "garments", "motion", "simulation",
+                                   "cameras", "output"))
+    name = top.string("name", p.stem)
+    top.string("description", "")
+
+    b = _Reader(top.raw("body", {}), file, "body", ("model", "topology", "phenotype", "mesh"))
+    if b.has("mesh") and (b.has("model") or b.has("topology") or b.has("phenotype")):
+        raise SceneError(f"{file}: body: give either 'mesh' or 'model'/'topology'/'phenotype', not both")
+    body = {"mesh": b.file_path("mesh", base, (".npz",)) if b.has("mesh") else None,
+            "topology": b.string("topology", "notoes_collapse10pc", ANNY_TOPOLOGIES),
+            "phenotype": {}}
+    if not b.has("mesh"):
+        b.string("model", "anny", ("anny",))
+        from .body import _validate_phenotype
+
+        body["phenotype"] = _validate_phenotype(b.mapping("phenotype"), f"{file}: body.phenotype")
+
+    graw = top.raw("garments", [])
+    if graw is None:
+        graw = []
+    if not isinstance(graw, list):
+        raise top.err("garments", f"expected a list, got {_type_name(graw)}")
+    garments, names = [], set()
+    for i, gd in enumerate(graw):
+        w = f"garments[{i}]"
+        g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material"))
+        if g.has("template") == g.has("mesh"):
+            raise SceneError(f"{file}: {w}: give exactly one of 'template' or 'mesh'")
+        template = g.string("template", None, TEMPLATES) if g.has("template") else None
+        gname = g.string("name", template or f"garment{i}")
+        if gname in names:
+            raise g.err("name", f"{gname!r} is used by an earlier garment")
+        names.add(gname)
+        mat = Material.from_dict(g.mapping("material"), f"{file}: {w}.material")
+        mesh = pins = edge = None
+        params = {}
+        if template:
+            for k in ("pins", "edge_length"):
+                if g.has(k):
+                    raise g.err(k, "applies to 'mesh' garments only (templates take params.edge_length)")
+            from .garment import template_params
+
+            params = g.mapping("params")
+            template_params(template, params, f"{file}: {w}")
+        else:
+            if g.has("params"):
+                raise g.err("params", "applies to templates only")
+            mesh = g.file_path("mesh", base, (".obj", ".ply"))
+            pins = g.raw("pins", "top")
+            if pins != "top":
+                if not isinstance(pins, list) or not pins or not all(isinstance(x, int) and not isinstance(x, bool) for x in pins):
+                    raise g.err("pins", f"expected 'top' or a non-empty list of vertex indices, got {pins!r}")
+            edge = g.number("edge_length", 0.0, 0.0) or None
+            if edge and pins != "top":
+                raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
+                                           "given by index (use pins: top)")
+        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}"))
+
+    m = _Reader(top.raw("motion", {"name": "rest"}), file, "motion", ("name", "file", "params", "speed"))
+    if m.has("name") == m.has("file"):
+        raise SceneError(f"{file}: motion: give exactly one of 'name' or 'file'")
+    motion = {"name": m.string("name", None, MOTION_NAMES) if m.has("name") else None,
+              "file": m.file_path("file", base, (".npz",)) if m.has("file") else None,
+              "params": m.mapping("params"), "speed": m.number("speed", 1.0, 0.0, True)}
+    if motion["file"] is not None and (m.has("params") or m.has("speed")):
+        raise SceneError(f"{file}: motion: 'params' and 'speed' apply to procedural motions only")
+
+    s = _Reader(top.raw("simulation", {}), file, "simulation", ("fps", "frames", "stepper", "substeps"))
+    fps = s.number("fps", 30.0, 0.0, True)
+    frames = s.integer("frames", 60, 1)
+    stepper = s.string("stepper", "skinned", tuple(sorted(STEPPERS)))
+    sub = s.raw("substeps", "auto")
+    if sub != "auto":
+        sub = s.integer("substeps", minimum=1)
+
+    cams = _parse_cameras(top, file)
+    o = _Reader(top.raw("output", {}), file, "output", ("per_frame",))
+    output = {"per_frame": o.string("per_frame", "none", ("none", "obj", "ply"))}
+    scene = Scene(file, name, body, garments, motion, fps, frames, stepper, sub, cams, output)
+    if motion["name"] is not None:
+        # validate the motion parameters now (cheap: a 2-frame motion), not after simulating
+        from .motion import ANNY_BONE_NAMES, make_motion
+
+        try:
+            make_motion(motion["name"], frames=2, fps=fps, speed=motion["speed"], bone_names=ANNY_BONE_NAMES,
+                        **motion["params"])
+        except PicaError as e:
+            raise SceneError(f"{file}: motion: {e}") from None
+    return scene

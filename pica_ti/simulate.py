@@ -1,0 +1,104 @@
+"""Run a scene: body by skinning, each garment by the chosen stepper, metrics per frame."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
+from .errors import PicaError
+from .export import atomic_write_json, write_frame_meshes, write_xdmf_sequence
+from .metrics import frame_metrics, summarise
+from .scene import Scene
+
+
+@dataclass
+class SimulationResult:
+    """body (T,V,3) and garments name -> (T,N,3) positions, metres; metrics dict."""
+
+    times: np.ndarray
+    body: np.ndarray
+    body_faces: np.ndarray
+    garments: dict = field(default_factory=dict)
+    garment_faces: dict = field(default_factory=dict)
+    metrics: dict = field(default_factory=dict)
+
+
+def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
+              progress: bool = True) -> SimulationResult:
+    """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state)."""
+    stepper_name = stepper or scene.stepper
+    step = make_stepper(stepper_name)
+    n = frames or scene.frames
+    if n < 1:
+        raise PicaError(f"frames must be >= 1, got {n}")
+    body = scene.build_body()
+    motion = scene.build_motion(n)
+    garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
+    dt = 1.0 / scene.fps
+    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:n])).double()
+    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:n])).double()
+    with torch.no_grad():
+        G = body.transforms(rot, tr)
+        from .body import linear_blend_skinning
+
+        body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
+    faces = body.faces.numpy()
+    frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
+    models = [ClothModel.from_garment(g) for g in garments]
+    states = []
+    for m in models:
+        x0 = m.skinned(G[0])
+        states.append(ClothState(x0, np.zeros_like(x0)))
+    traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}
+    per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, body_x[0], faces)]
+                 for m, s in zip(models, states)}
+    step_time = 0.0
+    bar = tqdm(range(1, n), desc=f"{scene.name} [{stepper_name}]", unit="frame", disable=not progress or n < 2)
+    for t in bar:
+        for i, m in enumerate(models):
+            t0 = time.perf_counter()
+            new = step.step(m, states[i], frames_b[t - 1], frames_b[t], dt)
+            step_time += time.perf_counter() - t0
+            per_frame[m.name].append(frame_metrics(states[i].x, new.x, dt, m.edges, m.rest_lengths,
+                                                   body_x[t], faces))
+            states[i] = new
+            traj[m.name].append(new.x.copy())
+    steps = max(n - 1, 1)
+    summary = {"scene": scene.name, "frames": n, "stepper": stepper_name, "fps": scene.fps,
+               "ms_per_frame": 1000.0 * step_time / steps}
+    all_frames = [d for name in per_frame for d in per_frame[name]]
+    summary.update(summarise(all_frames))
+    summary["garments"] = {}
+    for m in models:
+        s = summarise(per_frame[m.name])
+        s.update(vertices=m.num_vertices, faces=int(len(m.faces)), pinned=int(m.pinned.sum()),
+                 per_frame=per_frame[m.name])
+        summary["garments"][m.name] = s
+    summary["body_vertices"] = int(body_x.shape[1])
+    # per-frame metrics over all garments (worst garment at each frame)
+    summary["per_frame"] = [summarise([per_frame[name][t] for name in per_frame]) | {"frame": t}
+                            for t in range(n)] if models else []
+    res = SimulationResult(np.arange(n) / scene.fps, body_x, faces,
+                           {m.name: np.stack(traj[m.name]) for m in models},
+                           {m.name: m.faces for m in models}, summary)
+    return res
+
+
+def write_result(res: SimulationResult, out: str | Path, per_frame_format: str = "none") -> None:
+    """Write ``out/meshes.xdmf`` (+ ``.h5``), ``out/metrics.json`` and, if asked, per-frame
+    meshes under ``out/frames``; every file atomically."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    meshes = {"body": (res.body, res.body_faces)}
+    for name, x in res.garments.items():
+        meshes[name] = (x, res.garment_faces[name])
+    write_xdmf_sequence(out / "meshes.xdmf", meshes, res.times)
+    if per_frame_format != "none":
+        for name, (x, f) in meshes.items():
+            write_frame_meshes(out / "frames", name, x, f, per_frame_format)
+    atomic_write_json(out / "metrics.json", res.metrics)

@@ -1,0 +1,50 @@
+#!/usr/bin/env python
+"""Simulate a scene and write DIR/meshes.xdmf, DIR/metrics.json (and per-frame meshes).
+
+    python tools/simulate.py SCENE --out DIR [--stepper NAME] [--frames N] [--per-frame obj|ply]
+
+SCENE is a YAML file or the name of one under scenes/ (``default``).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scene", help="scene YAML file, or a name under scenes/ such as 'default'")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--stepper", help="override the scene's stepper")
+    ap.add_argument("--frames", type=int, help="override the scene's frame count")
+    ap.add_argument("--per-frame", choices=("none", "obj", "ply"), help="also write one mesh file per frame")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+
+    from pica_ti.cloth import STEPPERS
+    from pica_ti.errors import PicaError
+    from pica_ti.scene import load_scene
+    from pica_ti.simulate import run_scene, write_result
+
+    try:
+        if args.frames is not None and args.frames < 1:
+            raise PicaError(f"--frames: expected a positive number of frames, got {args.frames}")
+        if args.stepper is not None and args.stepper not in STEPPERS:
+            raise PicaError(f"--stepper: unknown stepper {args.stepper!r} (expected one of {', '.join(sorted(STEPPERS))})")
+        scene = load_scene(args.scene)
+        res = run_scene(scene, args.stepper, args.frames, progress=not args.quiet)
+        write_result(res, args.out, args.per_frame or scene.output["per_frame"])
+    except PicaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    m = res.metrics
+    garments = ", ".join(f"{k} {v['vertices']} verts" for k, v in m["garments"].items()) or "no garments"
+    print(f"{m['scene']}: {m['frames']} frames, stepper {m['stepper']}, {garments}, "
+          f"{m['ms_per_frame']:.2f} ms/frame, max speed {m['max_speed']:.2f} m/s, "
+          f"penetration {100 * m['penetration_fraction_max']:.2f}%, stretch max {m['stretch_max']:.3f}, "
+          f"NaN {'yes' if m['any_nan'] else 'no'} -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -14,6 +14,7 @@ bulk work (relaxation, projection) vectorised.
 
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
@@ -608,10 +609,13 @@ class _Remesher:
         pv, fa = self.arrays()
         e = unique_edges(fa)
         l2 = ((pv[e[:, 0]] - pv[e[:, 1]]) ** 2).sum(1)
-        stack = [tuple(x) for x in e[l2 > hi2].tolist()]
+        # longest edge first (Rivara-style bisection terminates; depth-first may not)
+        sel = np.flatnonzero(l2 > hi2)
+        heap = list(zip((-l2[sel]).tolist(), e[sel, 0].tolist(), e[sel, 1].tolist()))
+        heapq.heapify(heap)
         nsplit = 0
-        while stack:
-            a, b = stack.pop()
+        while heap:
+            _, a, b = heapq.heappop(heap)
             fs = vf[a] & vf[b]
             if not fs:
                 continue
@@ -640,11 +644,13 @@ class _Remesher:
                 vf[m].add(fi)
                 vf[m].add(g)
                 vf[c].add(g)
-                if _d2(P[m], P[c]) > hi2:
-                    stack.append((m, c))
-            if _d2(P[m], pa) > hi2:
-                stack.append((a, m))
-                stack.append((m, b))
+                dc = _d2(P[m], P[c])
+                if dc > hi2:
+                    heapq.heappush(heap, (-dc, m, c))
+            dm = _d2(P[m], pa)
+            if dm > hi2:
+                heapq.heappush(heap, (-dm, a, m))
+                heapq.heappush(heap, (-dm, m, b))
             nsplit += 1
         return nsplit
 
@@ -731,7 +737,7 @@ class _Remesher:
     def collapse_short(self, lo: float, hi: float, aspect_cap: float) -> int:
         lo2, hi2 = lo * lo, hi * hi
         total = 0
-        for _ in range(4):
+        for _ in range(2):
             pv, fa = self.arrays()
             e = unique_edges(fa)
             l2 = ((pv[e[:, 0]] - pv[e[:, 1]]) ** 2).sum(1)

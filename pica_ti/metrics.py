@@ -39,3 +39,10 @@ def summarise(per_frame: list[dict]) -> dict:
         "penetration_depth_max": max(m["penetration_depth_max"] for m in per_frame),
         "stretch_max": max(m["stretch_max"] for m in per_frame),
     }
+
+
+def worst(frames: list[dict]) -> dict:
+    """Merge one frame's metrics of several garments: the worst value of each."""
+    return {"any_nan": any(m["any_nan"] for m in frames),
+            **{k: max(m[k] for m in frames) for k in ("max_speed", "penetration_fraction",
+                                                      "penetration_depth_max", "stretch_max")}}

@@ -12,7 +12,7 @@ from tqdm import tqdm
 from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
 from .errors import PicaError
 from .export import atomic_write_json, write_frame_meshes, write_xdmf_sequence
-from .metrics import frame_metrics, summarise
+from .metrics import frame_metrics, summarise, worst
 from .scene import Scene
 
 
@@ -81,7 +81,7 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
         summary["garments"][m.name] = s
     summary["body_vertices"] = int(body_x.shape[1])
     # per-frame metrics over all garments (worst garment at each frame)
-    summary["per_frame"] = [summarise([per_frame[name][t] for name in per_frame]) | {"frame": t}
+    summary["per_frame"] = [{"frame": t, **worst([per_frame[name][t] for name in per_frame])}
                             for t in range(n)] if models else []
     res = SimulationResult(np.arange(n) / scene.fps, body_x, faces,
                            {m.name: np.stack(traj[m.name]) for m in models},

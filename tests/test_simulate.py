@@ -1,0 +1,97 @@
+"""tools/simulate.py end to end, metrics recomputed independently from what it wrote."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pica_ti.export import read_xdmf_sequence
+from pica_ti import mesh_ops
+
+ROOT = Path(__file__).resolve().parent.parent
+KEYS = ("frames", "stepper", "ms_per_frame", "any_nan", "max_speed", "penetration_fraction_max", "stretch_max")
+
+
+def ray_parity_inside(p, v, f, direction=(0.5773, 0.5774, 0.5775)):
+    """Points inside a closed mesh: odd number of crossings of a ray (Moller-Trumbore, dense)."""
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    e1, e2 = b - a, c - a
+    h = np.cross(d, e2)
+    det = np.einsum("fi,fi->f", e1, h)
+    ok = np.abs(det) > 1e-14
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = p[:, None, :] - a[None]
+    u = np.einsum("nfi,fi->nf", s, h) * inv
+    q = np.cross(s, e1[None])
+    w = np.einsum("i,nfi->nf", d, q) * inv
+    t = np.einsum("fi,nfi->nf", e2, q) * inv
+    hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > 0)
+    return hit.sum(1) % 2 == 1
+
+
+def run(*args):
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "simulate.py"), *map(str, args), "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "out"
+    r = run("default", "--out", out, "--frames", 6, "--per-frame", "obj")
+    assert r.returncode == 0, r.stderr
+    return out, r
+
+
+def test_outputs_and_summary(default_run):
+    out, r = default_run
+    assert (out / "meshes.xdmf").is_file() and (out / "meshes.h5").is_file()
+    m = json.loads((out / "metrics.json").read_text())
+    for k in KEYS:
+        assert k in m
+    assert m["frames"] == 6 and m["stepper"] == "skinned" and len(m["per_frame"]) == 6
+    assert "default: 6 frames, stepper skinned" in r.stdout
+    assert len(list((out / "frames").glob("skirt_*.obj"))) == 6
+    assert len(list((out / "frames").glob("body_*.obj"))) == 6
+
+
+def test_metrics_match_an_independent_recomputation(default_run):
+    out, _ = default_run
+    m = json.loads((out / "metrics.json").read_text())
+    t, X, F, part = read_xdmf_sequence(out / "meshes.xdmf")
+    parts = json.loads((out / "meshes.parts.json").read_text())["parts"]
+    assert parts == ["body", "skirt"]
+    nb = F[part == 0].max() + 1
+    fc = F[part == 1] - nb
+    cloth = X[:, nb:]
+    edges = mesh_ops.unique_edges(fc)
+    rest = cloth[0]  # skinned stepper: frame 0 is the skinned rest shape (root at rest)
+    L0 = np.linalg.norm(rest[edges[:, 0]] - rest[edges[:, 1]], axis=1)
+    stretch = max((np.linalg.norm(x[edges[:, 0]] - x[edges[:, 1]], axis=1) / L0).max() for x in cloth)
+    assert m["stretch_max"] == pytest.approx(stretch, rel=1e-4)
+    speed = (np.linalg.norm(np.diff(cloth, axis=0), axis=2).max()) * 30.0
+    assert m["max_speed"] == pytest.approx(speed, rel=1e-4)
+    # penetration: brute-force ray-parity inside test against the body at each frame
+    inside = [ray_parity_inside(cloth[k], X[k, :nb], F[part == 0]).mean() for k in (0, len(X) - 1)]
+    assert m["per_frame"][0]["penetration_fraction"] == pytest.approx(inside[0], abs=2e-3)
+    assert m["per_frame"][-1]["penetration_fraction"] == pytest.approx(inside[1], abs=2e-3)
+
+
+def test_scene_without_garments_allocates_no_cloth(tmp_path):
+    p = tmp_path / "bare.yaml"
+    p.write_text(yaml.safe_dump({"body": {"topology": "notoes_collapse3pc"}, "motion": {"name": "squat"},
+                                 "simulation": {"frames": 3}}))
+    r = run(p, "--out", tmp_path / "o")
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["garments"] == {} and m["frames"] == 3 and "no garments" in r.stdout
+
+
+def test_cli_rejects_bad_arguments(tmp_path):
+    r = run("default", "--out", tmp_path / "x", "--frames", 0)
+    assert r.returncode == 2 and "--frames" in r.stderr and not (tmp_path / "x").exists()
+    r = run("default", "--out", tmp_path / "x", "--stepper", "warp")
+    assert r.returncode == 2 and "unknown stepper 'warp'" in r.stderr

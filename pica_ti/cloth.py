@@ -16,43 +16,127 @@ from .garment import Garment, Material
 from . import mesh_ops
 
 
+def hinges_of(faces: np.ndarray) -> np.ndarray:
+    """Interior-edge hinges (H,4) ``(a, b, c, d)``: faces (a,b,c) and (b,a,d) share edge a-b.
+
+    ``faces`` (F,3) consistently oriented. c and d are the opposite vertices.
+    """
+    f = np.asarray(faces, np.int64)
+    he_from = f.reshape(-1)
+    he_to = f[:, [1, 2, 0]].reshape(-1)
+    opp = f[:, [2, 0, 1]].reshape(-1)
+    key = {(int(a), int(b)): int(c) for a, b, c in zip(he_from, he_to, opp)}
+    out = []
+    for (a, b), c in key.items():
+        d = key.get((b, a))
+        if d is not None and a < b:
+            out.append((a, b, c, d))
+    return np.asarray(out, np.int64).reshape(-1, 4)
+
+
+def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
+    """Signed dihedral angles (H,) radians of hinges (H,4) at positions x (N,3); 0 when flat."""
+    a, b, c, d = (x[hinges[:, k]] for k in range(4))
+    e = b - a
+    n1 = np.cross(e, c - a)
+    n2 = np.cross(a - b, d - b)
+    n1 /= np.linalg.norm(n1, axis=1, keepdims=True)
+    n2 /= np.linalg.norm(n2, axis=1, keepdims=True)
+    e = e / np.linalg.norm(e, axis=1, keepdims=True)
+    return np.arctan2(np.einsum("ij,ij->i", np.cross(n1, n2), e), np.einsum("ij,ij->i", n1, n2))
+
+
 @dataclass
 class ClothModel:
-    """Static cloth data. rest (N,3) m; faces (F,3); edges (E,2); rest_lengths (E,) m;
-    masses (N,) kg lumped from areal density (a third of each face's mass per corner);
-    pinned (N,) bool; skin_weights (N,J)."""
+    """Static cloth data (the mass-spring model, defined once for both steppers).
+
+    Topology: faces (F,3); stretch springs on the mesh edges ``edges`` (E,2); shear springs
+    ``shear`` (S,2) joining the two opposite vertices of each interior edge; bending hinges
+    ``hinges`` (H,4) on the interior edges (see :func:`hinges_of`).
+
+    Material mapping (documented in README "Cloth model"): with rest areas A_t,
+
+    * stretch spring e:  k_e = stretch * sum_{t adjacent e} A_t / L_e^2          (N/m)
+    * shear spring s:    k_s = shear * (A_1 + A_2) / (2 L_s^2)                   (N/m)
+    * hinge h:           k_h = bending * 3 L_e^2 / (A_1 + A_2)                   (N*m)
+    * vertex mass:       m_v = density * sum_{t adjacent v} A_t / 3              (kg)
+
+    so the unit coefficients ``k_edge``, ``k_shear``, ``k_hinge``, ``mass_unit`` below are
+    multiplied by the four physical parameters. For equilateral triangles of a sheet the
+    stretch springs give the lattice stiffness (sqrt(3)/2) * Y with Y = ``stretch``.
+    """
 
     name: str
     rest: np.ndarray
     faces: np.ndarray
     edges: np.ndarray
     rest_lengths: np.ndarray
-    masses: np.ndarray
+    k_edge: np.ndarray
+    shear: np.ndarray
+    shear_lengths: np.ndarray
+    k_shear: np.ndarray
+    hinges: np.ndarray
+    rest_angles: np.ndarray
+    k_hinge: np.ndarray
+    mass_unit: np.ndarray
     pinned: np.ndarray
     skin_weights: np.ndarray
     material: Material
+    #: indices of the body faces the cloth can touch (None: all); set by the scene runner
+    body_proxy: np.ndarray | None = None
 
     @staticmethod
     def from_garment(g: Garment) -> "ClothModel":
-        """Build the model from a garment (areal density -> lumped vertex masses)."""
-        edges = mesh_ops.unique_edges(g.faces)
-        rl = np.linalg.norm(g.rest_vertices[edges[:, 1]] - g.rest_vertices[edges[:, 0]], axis=1)
-        area = mesh_ops.face_areas(g.rest_vertices, g.faces)
-        m = np.zeros(len(g.rest_vertices))
-        np.add.at(m, g.faces.ravel(), np.repeat(area * g.material.density / 3.0, 3))
-        pinned = np.zeros(len(g.rest_vertices), bool)
-        pinned[g.pinned] = True
-        return ClothModel(g.name, g.rest_vertices, g.faces, edges, rl, m, pinned, g.skin_weights, g.material)
+        """Build the model from a garment's rest mesh, pins, weights and material."""
+        return ClothModel.from_mesh(g.name, g.rest_vertices, g.faces, g.pinned, g.skin_weights, g.material)
+
+    @staticmethod
+    def from_mesh(name: str, rest: np.ndarray, faces: np.ndarray, pinned_idx=(), skin_weights=None,
+                  material: Material | None = None) -> "ClothModel":
+        """Build the model from a rest mesh (N,3) m, faces (F,3), pinned vertex indices."""
+        rest = np.asarray(rest, np.float64)
+        faces = np.asarray(faces, np.int64)
+        n = len(rest)
+        area = mesh_ops.face_areas(rest, faces)
+        edges = mesh_ops.unique_edges(faces)
+        rl = np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1)
+        # sum of adjacent face areas per undirected edge
+        fe = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], -1).reshape(-1, 2), axis=1)
+        idx = np.searchsorted(edges[:, 0] * n + edges[:, 1], fe[:, 0] * n + fe[:, 1])
+        edge_area = np.bincount(idx, weights=np.repeat(area, 3), minlength=len(edges))
+        hinges = hinges_of(faces)
+        # the two faces of each hinge: (a,b,c) and (b,a,d)
+        a, b, c, d = (rest[hinges[:, k]] for k in range(4))
+        A1 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        A2 = 0.5 * np.linalg.norm(np.cross(a - b, d - b), axis=1)
+        shear = hinges[:, 2:4].copy()
+        sl = np.linalg.norm(c - d, axis=1)
+        he = np.linalg.norm(b - a, axis=1)
+        m = np.zeros(n)
+        np.add.at(m, faces.ravel(), np.repeat(area / 3.0, 3))
+        pinned = np.zeros(n, bool)
+        pinned[np.asarray(pinned_idx, np.int64)] = True
+        if skin_weights is None:
+            skin_weights = np.zeros((n, 1), np.float32)
+        return ClothModel(name, rest, faces, edges, rl, edge_area / rl ** 2, shear, sl,
+                          (A1 + A2) / (2 * sl ** 2), hinges, dihedral_angles(rest, hinges),
+                          3 * he ** 2 / (A1 + A2), m, pinned, np.asarray(skin_weights, np.float32),
+                          material or Material())
 
     @property
     def num_vertices(self) -> int:
         return len(self.rest)
 
+    def masses(self, density: float | None = None) -> np.ndarray:
+        """Vertex masses (N,) kg at ``density`` kg/m^2 (default: the material's)."""
+        return self.mass_unit * (self.material.density if density is None else density)
+
     def skinned(self, transforms: torch.Tensor) -> np.ndarray:
         """Cloth positions (N,3) that skinning alone gives for body transforms (J,4,4)."""
-        G = transforms[None].double()
-        x = linear_blend_skinning(torch.from_numpy(self.rest), torch.from_numpy(self.skin_weights).double(), G)
-        return x[0].numpy()
+        W = self.skin_weights.astype(np.float64) if self.skin_weights.dtype != np.float64 else self.skin_weights
+        self.skin_weights = W  # keep float64 once converted: this runs every step
+        A = (W @ transforms[:, :3, :].double().reshape(len(transforms), 12).numpy()).reshape(-1, 3, 4)
+        return np.einsum("nab,nb->na", A[:, :, :3], self.rest) + A[:, :, 3]
 
 
 @dataclass
@@ -94,6 +178,9 @@ class SkinnedStepper(Stepper):
 
     name = "skinned"
 
+    def __init__(self, substeps=1):
+        pass
+
     def step(self, model, state, body_now, body_next, dt):
         if not (dt > 0 and np.isfinite(dt)):
             raise PicaError(f"stepper 'skinned': dt must be a positive finite number of seconds, got {dt!r}")
@@ -101,11 +188,23 @@ class SkinnedStepper(Stepper):
         return ClothState(x, (x - state.x) / dt)
 
 
-STEPPERS = {"skinned": SkinnedStepper}
+#: stepper name -> class, or "module:Class" imported on first use (keeps Taichi out of
+#: programs that only skin)
+STEPPERS = {
+    "skinned": SkinnedStepper,
+    "classical": "pica_ti.kernels.mass_spring:ImplicitEulerStepper",
+    "explicit": "pica_ti.kernels.mass_spring:SymplecticEulerStepper",
+}
 
 
 def make_stepper(name: str, **options) -> Stepper:
     """The stepper registered as ``name``; PicaError listing the known ones otherwise."""
     if name not in STEPPERS:
         raise PicaError(f"unknown stepper {name!r} (expected one of {', '.join(sorted(STEPPERS))})")
-    return STEPPERS[name](**options)
+    cls = STEPPERS[name]
+    if isinstance(cls, str):
+        import importlib
+
+        mod, attr = cls.split(":")
+        cls = getattr(importlib.import_module(mod), attr)
+    return cls(**options)

@@ -32,7 +32,7 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
               progress: bool = True) -> SimulationResult:
     """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state)."""
     stepper_name = stepper or scene.stepper
-    step = make_stepper(stepper_name)
+    step = make_stepper(stepper_name, substeps=scene.substeps)
     n = frames or scene.frames
     if n < 1:
         raise PicaError(f"frames must be >= 1, got {n}")
@@ -50,6 +50,9 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     faces = body.faces.numpy()
     frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
     models = [ClothModel.from_garment(g) for g in garments]
+    if stepper_name != "skinned":
+        for m in models:
+            m.body_proxy = body_proxy_faces(m, G, body_x, faces)
     states = []
     for m in models:
         x0 = m.skinned(G[0])
@@ -87,6 +90,25 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
                            {m.name: np.stack(traj[m.name]) for m in models},
                            {m.name: m.faces for m in models}, summary)
     return res
+
+
+PROXY_MARGIN = 0.15  # m: how far cloth may stray from its skinned position towards the body
+
+
+def body_proxy_faces(model: ClothModel, G: torch.Tensor, body_x: np.ndarray, faces: np.ndarray,
+                     margin: float = PROXY_MARGIN, every: int = 3) -> np.ndarray:
+    """Indices of the body faces the cloth can touch: those with a vertex within ``margin``
+    of the garment's skinned position at any (sampled) frame. The collider only sees these.
+
+    G (T,J,4,4) body transforms, body_x (T,V,3) body vertices, faces (F,3)."""
+    from scipy.spatial import cKDTree
+
+    near = np.zeros(body_x.shape[1], bool)
+    for t in list(range(0, len(body_x), every)) + [len(body_x) - 1]:
+        cloth = model.skinned(G[t])
+        d, _ = cKDTree(cloth).query(body_x[t], distance_upper_bound=margin)
+        near |= np.isfinite(d)
+    return np.nonzero(near[faces].any(1))[0]
 
 
 def write_result(res: SimulationResult, out: str | Path, per_frame_format: str = "none") -> None:

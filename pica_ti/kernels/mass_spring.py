@@ -1,0 +1,331 @@
+"""Classical cloth steppers over the one energy: implicit Euler (the reference) and explicit
+symplectic Euler (a second opinion).
+
+Implicit: Newton's method on the incremental potential with a matrix-free, block-Jacobi
+preconditioned conjugate-gradient inner solve (Taichi kernels) and a backtracking line search
+that never increases the energy. Contacts (nearest body points and normals) are taken at the
+start of the step against the body at the end of the step, and re-taken once after Newton
+converges if the solution moved into new contact. Pinned vertices follow their skinned
+targets exactly.
+
+Explicit: symplectic Euler with the substep count from the stability bound (the largest
+eigenvalue of M^-1 H, by power iteration on the same Hessian kernels, with the collision
+penalty's stiffness at a bounded depth), body motion interpolated within the frame.
+"""
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..cloth import BodyFrame, ClothModel, ClothState, Stepper
+from ..energy import ContactSet, StepInputs
+from ..errors import PicaError
+import os
+
+from .energy import ClothKernels, P_WIN
+
+DEBUG = bool(os.environ.get("PICA_TI_DEBUG_NEWTON"))
+
+
+@dataclass
+class ContactSettings:
+    """Collision penalty constants: kappa J/m^3, eps m (offset of Eq. 15), radius m (query
+    reach), eps_u m (friction smoothing width)."""
+
+    kappa: float = 1.0e6
+    eps: float = 0.003
+    radius: float = 0.04
+    eps_u: float = 1.0e-4
+
+
+def _check_dt(name: str, dt) -> float:
+    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
+        raise PicaError(f"stepper '{name}': dt must be a positive finite number of seconds, got {dt!r}")
+    return float(dt)
+
+
+class _BodyContacts:
+    """Per-garment body collider over the garment's body proxy faces."""
+
+    def __init__(self, model: ClothModel, body_faces: np.ndarray, num_body_vertices: int):
+        faces = np.asarray(body_faces).reshape(-1, 3)
+        if model.body_proxy is not None:
+            faces = faces[model.body_proxy]
+        self.faces = faces
+        self.collider = None
+        if len(faces):  # no body within reach: no collider is allocated at all
+            from .collision import BodyCollider
+
+            self.collider = BodyCollider(faces, num_body_vertices)
+
+    def contacts(self, x: np.ndarray, body_now: np.ndarray, body_next: np.ndarray, s: ContactSettings,
+                 free: np.ndarray) -> ContactSet:
+        """Contacts of points x (N,3) against the body at ``body_next`` (V,3); the contact
+        point's motion is measured from ``body_now``."""
+        if self.collider is None:
+            return ContactSet.empty(len(x))
+        self.collider.update(body_next)
+        q = self.collider.query(x, s.radius)
+        act = (q["face"] >= 0) & free
+        n = len(x)
+        point = np.where(act[:, None], q["point"], 0.0)
+        normal = np.where(act[:, None], q["normal"], 0.0)
+        tri = self.faces[np.maximum(q["face"], 0)]
+        prev = np.einsum("nk,nkj->nj", q["bary"], body_now[tri])
+        motion = np.where(act[:, None], q["point"] - prev, 0.0)
+        gap = np.einsum("ij,ij->i", x - point, normal)
+        lam = np.where(act, 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2, 0.0)
+        return ContactSet(point, normal, act, lam, motion)
+
+
+class _Cache:
+    """Per-model Taichi kernels and colliders, built on first use."""
+
+    def __init__(self):
+        self._k = {}
+
+    def get(self, model: ClothModel, body: BodyFrame):
+        key = id(model)
+        if key not in self._k:
+            self._k[key] = (ClothKernels(model), _BodyContacts(model, body.faces, len(body.vertices)))
+        return self._k[key]
+
+
+@dataclass
+class StepReport:
+    """What the last step did: Newton iterations, CG iterations, contact passes, final energy."""
+
+    newton: int = 0
+    cg: int = 0
+    passes: int = 0
+    energy: float = 0.0
+    substeps: int = 1
+
+
+class ImplicitEulerStepper(Stepper):
+    """Implicit Euler by Newton-PCG on the incremental potential (the classical reference).
+
+    newton_iters: at most this many Newton iterations per contact pass; tol: stop when the
+    largest vertex update is below tol metres; cg_iters, cg_tol: inner solve limits (relative
+    residual); substeps: implicit steps per frame (1 is stable at dt = 1/30 s).
+    """
+
+    name = "classical"
+
+    def __init__(self, newton_iters: int = 10, tol: float = 1e-4, cg_iters: int = 200, cg_tol: float = 1e-3,
+                 substeps: int | str = 1, contact: ContactSettings | None = None, contact_passes: int = 2):
+        for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
+        if not (isinstance(tol, (int, float)) and tol > 0) or not (isinstance(cg_tol, (int, float)) and 0 < cg_tol < 1):
+            raise PicaError(f"stepper '{self.name}': tol must be > 0 and cg_tol in (0, 1), got {tol!r}, {cg_tol!r}")
+        if substeps == "auto":
+            substeps = 1
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        self.newton_iters, self.tol, self.cg_iters, self.cg_tol = newton_iters, tol, cg_iters, cg_tol
+        self.substeps = substeps
+        self.contact = contact or ContactSettings()
+        self.contact_passes = contact_passes
+        self.cache = _Cache()
+        self.report = StepReport()
+
+    def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
+             dt: float) -> ClothState:
+        dt = _check_dt(self.name, dt)
+        state.check(f"stepper '{self.name}': input state of '{model.name}'")
+        K, contacts = self.cache.get(model, body_now)
+        target_now = model.skinned(body_now.transforms)
+        target_next = model.skinned(body_next.transforms)
+        n = self.substeps
+        h = dt / n
+        x, v = state.x.copy(), state.v.copy()
+        rep = StepReport(substeps=n)
+        for k in range(n):
+            a0, a1 = k / n, (k + 1) / n
+            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
+            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
+            pin = (1 - a1) * target_now + a1 * target_next
+            x_new = self._solve(K, contacts, model, x, v, h, b0, b1, pin, rep)
+            v = (x_new - x) / h
+            x = x_new
+        self.report = rep
+        out = ClothState(x, v)
+        out.check(f"stepper '{self.name}': result for '{model.name}'")
+        return out
+
+    def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep):
+        s = self.contact
+        free = ~model.pinned
+        x = x_t + dt * v_t
+        x[model.pinned] = pin[model.pinned]
+        cset = contacts.contacts(x_t, body0, body1, s, free)
+        for p in range(self.contact_passes):
+            inputs = StepInputs(x_t, v_t, dt, pin, cset, s.kappa, s.eps, s.eps_u,
+                                model.material.damping, model.material.friction)
+            K.set_inputs(inputs)
+            x = self._newton(K, x, rep)
+            rep.passes = p + 1
+            if p + 1 == self.contact_passes:
+                break
+            new = contacts.contacts(x, body0, body1, s, free)
+            gap = np.einsum("ij,ij->i", x - new.point, new.normal)
+            # a second pass only if the solution reached contacts the first pass did not see
+            fresh = new.active & ~cset.active & (gap < s.eps)
+            if not fresh.any():
+                break
+            keep = cset.active & ~fresh
+            # lagged friction force from the first pass stays for old contacts
+            new.lam[keep] = cset.lam[keep]
+            cset = new
+        return x
+
+    def _newton(self, K: ClothKernels, x0: np.ndarray, rep: StepReport) -> np.ndarray:
+        K.set_x(x0)
+        K._pin()
+        E = K.energy()
+        for it in range(self.newton_iters):
+            K._gradient(1)
+            K._hessian()
+            rep.cg += K.pcg(self.cg_iters, self.cg_tol)
+            K._dir_stats()
+            gdx = float(K.s0[None])
+            step_max = float(K.s3[None])
+            rep.newton += 1
+            if not gdx < 0:  # not a descent direction (should not happen with a PSD Hessian)
+                break
+            K._save_x0()
+            if DEBUG:
+                print(f"  newton {it}: E={E:.6e} g.dx={gdx:.3e} |dx|max={step_max:.3e}")
+            alpha = 1.0
+            accepted = False
+            for _ in range(30):
+                K._trial(alpha)
+                E_new = K.energy()
+                if E_new <= E + 1e-4 * alpha * gdx:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                K._trial(0.0)  # keep the last iterate: never increase the energy
+                break
+            E = E_new
+            if alpha * step_max < self.tol:
+                break
+        rep.energy = E
+        return K.get_x()
+
+
+class SymplecticEulerStepper(Stepper):
+    """Explicit symplectic Euler over the same forces (the potential without inertia), with
+    the substep count from the stability bound unless given.
+
+    safety: fraction of the stability limit 2/omega_max used; query_every: substeps between
+    body-contact queries (contact planes move with the body in between)."""
+
+    name = "explicit"
+
+    def __init__(self, substeps: int | str = "auto", safety: float = 0.5, contact: ContactSettings | None = None,
+                 query_every: int = 4, max_substeps: int = 5000):
+        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
+            raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        if not (0 < safety <= 1):
+            raise PicaError(f"stepper '{self.name}': safety must be in (0, 1], got {safety!r}")
+        self.substeps, self.safety = substeps, safety
+        self.contact = contact or ContactSettings()
+        self.query_every, self.max_substeps = query_every, max_substeps
+        self.cache = _Cache()
+        self._bound = {}
+        self.report = StepReport()
+
+    def stability_bound(self, model: ClothModel, K: ClothKernels) -> dict:
+        """omega_max (rad/s) of M^-1 H at the rest shape plus the contact stiffness at the
+        deepest violation we allow (eps + 1 cm), and the resulting largest stable substep."""
+        if id(model) in self._bound:
+            return self._bound[id(model)]
+        s = self.contact
+        n = model.num_vertices
+        x = model.rest
+        K.set_inputs(StepInputs(x, np.zeros_like(x), 1.0, x, ContactSet.empty(n), s.kappa, s.eps, s.eps_u,
+                                0.0, 0.0), inertia=False, friction=False)
+        K.set_x(x)
+        K._hessian()
+        m = model.masses()
+        free = ~model.pinned
+        rng = np.random.default_rng(0)
+        p = rng.normal(size=(n, 3))
+        p[~free] = 0
+        lam = 0.0
+        for _ in range(40):
+            p /= np.sqrt((p * p * m[:, None]).sum())  # M-normalised
+            K.p.from_numpy(p.astype(K.np_real))
+            K._matvec(K.p, K.Ap)
+            q = K.Ap.to_numpy() / m[:, None]
+            lam = float((q * p * m[:, None]).sum())
+            p = q
+        contact_k = 6.0 * s.kappa * (s.eps + 0.01)
+        omega2 = 1.2 * lam + contact_k / m[free].min()
+        dt_max = 2.0 / math.sqrt(omega2)
+        # wave-speed (CFL) estimate for reference: c = sqrt(stiffness / areal density)
+        mat = model.material
+        c = math.sqrt(max(mat.stretch, mat.shear) * 2.0 / mat.density)
+        out = {"omega_max": math.sqrt(omega2), "dt_max": dt_max, "dt_cfl": float(model.rest_lengths.min() / c)}
+        self._bound[id(model)] = out
+        return out
+
+    def step(self, model, state, body_now, body_next, dt):
+        dt = _check_dt(self.name, dt)
+        state.check(f"stepper '{self.name}': input state of '{model.name}'")
+        K, contacts = self.cache.get(model, body_now)
+        if self.substeps == "auto":
+            b = self.stability_bound(model, K)
+            n = int(math.ceil(dt / (self.safety * b["dt_max"])))
+            if n > self.max_substeps:
+                raise PicaError(f"stepper '{self.name}': the stability bound asks for {n} substeps per frame "
+                                f"(max {self.max_substeps}); use the implicit stepper")
+        else:
+            n = self.substeps
+        h = dt / n
+        s = self.contact
+        mat = model.material
+        m = model.masses()[:, None]
+        free = ~model.pinned
+        t_now = model.skinned(body_now.transforms)
+        t_next = model.skinned(body_next.transforms)
+        x, v = state.x.copy(), state.v.copy()
+        cset = None
+        for k in range(n):
+            a0, a1 = k / n, (k + 1) / n
+            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
+            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
+            if cset is None or k % self.query_every == 0:
+                cset = contacts.contacts(x, b0, b1, s, free)
+                frame_motion = cset.motion
+            else:
+                cset.point = cset.point + frame_motion  # planes ride with the body
+            K.set_inputs(StepInputs(x - v * h, np.zeros_like(x), h, t_next, cset, s.kappa, s.eps, s.eps_u,
+                                    mat.damping, 0.0), inertia=False, friction=False)
+            K.set_x(x)
+            K._gradient(1)
+            f = -K.grad.to_numpy().astype(np.float64)
+            v_new = v + h * f / m
+            if mat.friction > 0 and cset.active.any():
+                a = cset.active
+                nrm = cset.normal[a]
+                gap = np.einsum("ij,ij->i", x[a] - cset.point[a], nrm)
+                dvn = h * 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2 / m[a, 0]
+                vb = frame_motion[a] / h
+                rel = v_new[a] - vb
+                rt = rel - np.einsum("ij,ij->i", rel, nrm)[:, None] * nrm
+                rtn = np.linalg.norm(rt, axis=1)
+                scale = np.where(rtn > 0, np.maximum(0.0, 1.0 - mat.friction * dvn / np.maximum(rtn, 1e-30)), 1.0)
+                v_new[a] = v_new[a] - (1.0 - scale)[:, None] * rt
+            x_new = x + h * v_new
+            pin = (1 - a1) * t_now + a1 * t_next
+            x_new[~free] = pin[~free]
+            v_new[~free] = (pin[~free] - x[~free]) / h
+            x, v = x_new, v_new
+        out = ClothState(x, v)
+        self.report = StepReport(substeps=n)
+        out.check(f"stepper '{self.name}': result for '{model.name}'")
+        return out

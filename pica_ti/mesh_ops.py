@@ -15,6 +15,7 @@ bulk work (relaxation, projection) vectorised.
 from __future__ import annotations
 
 import heapq
+from bisect import bisect_right
 import math
 
 import numpy as np
@@ -81,8 +82,9 @@ def _corner_fans(faces: np.ndarray):
     """Label the corners (3F,) of ``faces`` by vertex fan.
 
     Two corners at the same vertex are in the same fan when their faces share an
-    edge incident to that vertex.  Returns (labels (3F,), corner_vertex (3F,),
-    fan_count_per_label_vertex) where the last is the vertex of every label.
+    edge incident to that vertex (corner 3*f + i is faces[f, i]).  Returns
+    (labels (3F,), corner_vertex (3F,), label_vertex (n_labels,)): the fan label of
+    every corner, its vertex, and the vertex every label belongs to.
     """
     nc = faces.size
     h1, h2, _, _ = _half_edge_pairs(faces)
@@ -94,7 +96,7 @@ def _corner_fans(faces: np.ndarray):
     match = cv[o1] == cv[o2]  # same direction (inconsistent) -> origins share a vertex
     ra = np.concatenate([o1, d1])
     rb = np.concatenate([np.where(match, o2, d2), np.where(match, d2, o2)])
-    graph = coo_matrix((np.ones(ra.size, dtype=np.int8), (ra, rb)), shape=(nc, nc))
+    graph = coo_matrix((np.ones(ra.size, dtype=np.float32), (ra, rb)), shape=(nc, nc))
     _, labels = connected_components(graph, directed=False)
     label_vertex = np.zeros(labels.max() + 1 if nc else 0, dtype=np.int64)
     label_vertex[labels] = cv
@@ -343,7 +345,7 @@ def _face_components(f: np.ndarray) -> np.ndarray:
     """Edge-connected component label of every face of f (F,3)."""
     nf = f.shape[0]
     h1, h2, _, _ = _half_edge_pairs(f)
-    g = coo_matrix((np.ones(h1.size, dtype=np.int8), (h1 // 3, h2 // 3)), shape=(nf, nf))
+    g = coo_matrix((np.ones(h1.size, dtype=np.float32), (h1 // 3, h2 // 3)), shape=(nf, nf))
     _, labels = connected_components(g, directed=False)
     return labels
 
@@ -385,13 +387,18 @@ def clean_submesh(vertices: np.ndarray, faces: np.ndarray, where: str
     F' (F', 3) int64, old_index (N',) int64).  The result passes :func:`validate_mesh`;
     MeshError (starting with ``where``) if nothing usable is left.
 
-    Note: ear removal is repeated until stable, so strips only one triangle wide
-    are eroded away completely.
+    The subset is assumed consistently oriented (as a cut from an oriented mesh is);
+    orientation is not repaired.  Ear removal is repeated until stable, so strips
+    only one triangle wide are eroded away completely (unless that would remove
+    every face).
     """
     v, f = _check_arrays(vertices, faces, where)
     rep = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
     area = 0.5 * np.linalg.norm(_face_cross(v, f), axis=1)
     f = f[~rep & (area >= 1e-12)]
+    if f.shape[0]:  # drop repeated faces (same three vertices), keep the first
+        _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+        f = f[np.sort(first)]
     for _ in range(10000):
         if f.shape[0] == 0:
             break
@@ -421,8 +428,10 @@ def clean_submesh(vertices: np.ndarray, faces: np.ndarray, where: str
             remove |= bad_corner.reshape(nf, 3).any(axis=1)
         nbnd = (he_cnt == 1).sum(axis=1)
         ears = nbnd >= 2
-        if (remove | ears).all():
-            ears = nbnd >= 3  # would delete everything: keep ears of a tiny patch
+        if (remove | ears).all():  # would delete everything: spare the ears
+            ears = nbnd >= 3
+            if (remove | ears).all():
+                ears[:] = False
         remove |= ears
         if not remove.any():
             break
@@ -487,34 +496,70 @@ def _closest_on_triangles(p, a, b, c):
     return res
 
 
-def _closest_on_segments(p, a, b):
-    """Closest points on segments [a, b] to p; all (..., 3)."""
-    ab = b - a
-    den = (ab * ab).sum(-1)
-    t = ((p - a) * ab).sum(-1) / np.where(den > 0, den, 1.0)
-    t = np.clip(t, 0.0, 1.0)
-    return a + ab * t[..., None]
+def _refine_triangles(a, b, c, rmax, max_count):
+    """Bisect (longest edge) triangles whose centre-to-corner radius exceeds rmax.
+
+    The union of the output triangles is the same surface; it only makes the
+    candidate search of the nearest-point queries efficient.
+    """
+    for _ in range(40):
+        cen = (a + b + c) / 3.0
+        rad = np.maximum(np.maximum(np.linalg.norm(a - cen, axis=1),
+                                    np.linalg.norm(b - cen, axis=1)),
+                         np.linalg.norm(c - cen, axis=1))
+        big = rad > rmax
+        nb = int(big.sum())
+        if nb == 0 or a.shape[0] + nb > max_count:
+            break
+        A, B, C = a[big], b[big], c[big]
+        lab = ((A - B) ** 2).sum(1)
+        lbc = ((B - C) ** 2).sum(1)
+        lca = ((C - A) ** 2).sum(1)
+        # rotate every triangle so that (B, C) is its longest edge
+        r1 = (lca >= lab) & (lca >= lbc)  # longest is C-A -> (B, C, A)
+        r2 = ~r1 & (lab >= lbc)  # longest is A-B -> (C, A, B)
+        A2 = np.where(r1[:, None], B, np.where(r2[:, None], C, A))
+        B2 = np.where(r1[:, None], C, np.where(r2[:, None], A, B))
+        C2 = np.where(r1[:, None], A, np.where(r2[:, None], B, C))
+        M = 0.5 * (B2 + C2)
+        keep = ~big
+        a = np.concatenate([a[keep], A2, A2])
+        b = np.concatenate([b[keep], B2, M])
+        c = np.concatenate([c[keep], M, C2])
+    return a, b, c
 
 
-class _NearestPrimitive:
-    """Exact nearest point on a set of primitives (triangles or segments).
+class _SurfaceProjector:
+    """Exact nearest point on a triangle mesh (the remesher's reference surface).
 
-    Candidates come from a KD-tree on primitive centres; the candidate count is
-    grown until the bound  dist >= |q - centre| - radius_max  proves the best one.
+    Candidates come from a KD-tree on triangle centres; the candidate count grows
+    until the bound  dist >= |q - centre| - radius_max  proves the best one.
+    Oversized triangles are bisected first so that radius_max stays small.
     """
 
-    def __init__(self, corners: list[np.ndarray]):
-        self.corners = corners
-        cen = sum(corners) / len(corners)
-        self.radius = float(max(np.linalg.norm(c - cen, axis=1).max() for c in corners))
+    def __init__(self, v: np.ndarray, f: np.ndarray):
+        a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+        cen = (a + b + c) / 3.0
+        rad = np.linalg.norm(np.stack([a - cen, b - cen, c - cen]), axis=2).max(0)
+        a, b, c = _refine_triangles(a, b, c, 2.0 * float(np.median(rad)),
+                                    max_count=4 * a.shape[0] + 20000)
+        self.a, self.b, self.c = a, b, c
+        nrm = np.cross(b - a, c - a)
+        self.normals = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+        cen = (a + b + c) / 3.0
+        self.radius = float(np.linalg.norm(np.stack([a - cen, b - cen, c - cen]),
+                                           axis=2).max())
         self.tree = cKDTree(cen)
         self.n = cen.shape[0]
 
-    def project(self, pts: np.ndarray) -> np.ndarray:
+    def project(self, pts: np.ndarray, return_normals: bool = False):
+        """Nearest points (M, 3) on the reference triangles to pts (M, 3)
+        [and the unit normals (M, 3) of the triangles they lie on]."""
         out = np.empty_like(pts)
+        tri = np.empty(pts.shape[0], dtype=np.int64)
         pending = np.arange(pts.shape[0])
         k = min(8, self.n)
-        budget = 400_000  # candidate evaluations per chunk
+        budget = 300_000  # candidate evaluations per chunk (memory bound)
         while pending.size:
             still = []
             step = max(1, budget // k)
@@ -524,22 +569,95 @@ class _NearestPrimitive:
                 dk, ik = self.tree.query(q, k=k)
                 if k == 1:
                     dk, ik = dk[:, None], ik[:, None]
-                cs = [c[ik] for c in self.corners]
-                qq = np.broadcast_to(q[:, None, :], cs[0].shape)
-                if len(cs) == 3:
-                    cp = _closest_on_triangles(qq, *cs)
-                else:
-                    cp = _closest_on_segments(qq, *cs)
+                qq = np.broadcast_to(q[:, None, :], ik.shape + (3,))
+                cp = _closest_on_triangles(qq, self.a[ik], self.b[ik], self.c[ik])
                 d = np.linalg.norm(cp - qq, axis=-1)
                 j = np.argmin(d, axis=1)
                 r = np.arange(idx.size)
                 best = d[r, j]
                 out[idx] = cp[r, j]
+                tri[idx] = ik[r, j]
                 ok = (k >= self.n) | (dk[:, -1] - self.radius >= best)
                 still.append(idx[~ok])
-            pending = np.concatenate(still) if still else pending[:0]
+            pending = np.concatenate(still)
             k = min(self.n, k * 4)
+        if return_normals:
+            return out, self.normals[tri]
         return out
+
+
+class _Polyline:
+    """A closed boundary polyline parameterised by arc length s in [0, T) metres."""
+
+    def __init__(self, q: np.ndarray):
+        self.q = q
+        self.seg = np.roll(q, -1, axis=0) - q
+        ln = np.linalg.norm(self.seg, axis=1)
+        self.ln = np.where(ln > 0, ln, 1.0)
+        self.s = np.concatenate([[0.0], np.cumsum(ln)])
+        self.T = float(self.s[-1])
+        self._s = self.s.tolist()
+        self._q = q.tolist()
+        self._seg = self.seg.tolist()
+        self._ln = self.ln.tolist()
+
+    def at(self, s: np.ndarray) -> np.ndarray:
+        """Points (M, 3) at arc-length parameters s (M,)."""
+        s = np.mod(s, self.T)
+        k = np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, self.q.shape[0] - 1)
+        t = (s - self.s[k]) / self.ln[k]
+        return self.q[k] + self.seg[k] * t[:, None]
+
+    def at1(self, s: float) -> list:
+        s = s % self.T
+        k = min(max(bisect_right(self._s, s) - 1, 0), len(self._q) - 1)
+        t = (s - self._s[k]) / self._ln[k]
+        q, d = self._q[k], self._seg[k]
+        return [q[0] + d[0] * t, q[1] + d[1] * t, q[2] + d[2] * t]
+
+    def mid(self, su: float, sw: float) -> float:
+        """Parameter half-way from su forwards (loop direction) to sw."""
+        return (su + 0.5 * ((sw - su) % self.T)) % self.T
+
+    def _turning(self, w: float) -> np.ndarray:
+        """Turning angle (degrees) at every vertex between the chords to +-w."""
+        si = self.s[:-1]
+        din = self.q - self.at(si - w)
+        dout = self.at(si + w) - self.q
+        din /= np.maximum(np.linalg.norm(din, axis=1, keepdims=True), 1e-300)
+        dout /= np.maximum(np.linalg.norm(dout, axis=1, keepdims=True), 1e-300)
+        return np.degrees(np.arccos(np.clip((din * dout).sum(1), -1.0, 1.0)))
+
+    def corners(self, window: float, min_angle_deg: float) -> np.ndarray:
+        """Indices of sharp corners: vertices where the polyline turns by more than
+        min_angle_deg between chords of arc length ``window`` (at least 4 segments)
+        and the turn is concentrated (about as large at half that scale: rules out
+        tight smooth curves), one vertex (the sharpest) per corner."""
+        n = self.q.shape[0]
+        if n < 3 or self.T <= 0:
+            return np.zeros(0, dtype=np.int64)
+        w = min(max(window, 4.0 * float(np.median(self.ln))), self.T / 4.0)
+        ang = self._turning(w)
+        cand = ang > min_angle_deg
+        if cand.any():
+            cand &= self._turning(0.5 * w) > 0.7 * ang
+        si = self.s[:-1]
+        T = self.T
+        out = []
+        for i in np.flatnonzero(cand).tolist():
+            is_max = True
+            for step in (1, -1):  # neighbours within half a window on both sides
+                j = (i + step) % n
+                while j != i and min((si[j] - si[i]) % T, (si[i] - si[j]) % T) < 0.5 * w:
+                    if ang[j] > ang[i] or (ang[j] == ang[i] and j < i):
+                        is_max = False
+                        break
+                    j = (j + step) % n
+                if not is_max:
+                    break
+            if is_max:
+                out.append(i)
+        return np.asarray(out, dtype=np.int64)
 
 
 # ----------------------------------------------------------------------------
@@ -558,7 +676,7 @@ def _d2(p, q):
 
 
 def _tri_aspect(p0, p1, p2):
-    """(cross vector, aspect ratio) of a triangle given as 3-sequences."""
+    """(cross vector, aspect ratio, |cross| = 2*area) of a triangle of 3-sequences."""
     n = _tri_cross(p0, p1, p2)
     tw = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
     l2 = max(_d2(p0, p1), _d2(p1, p2), _d2(p2, p0))
@@ -566,11 +684,16 @@ def _tri_aspect(p0, p1, p2):
 
 
 class _Remesher:
-    """Editable triangle mesh: faces as lists (None when deleted), vertex->face sets."""
+    """Editable triangle mesh: faces as lists (None when deleted), vertex->face sets.
+
+    Boundary vertices carry (loop id, arc-length parameter on the original loop);
+    sharp corners of the original boundary are pinned.
+    """
 
     COS_MIN = 0.5  # min cosine between a face normal before and after an operation
 
-    def __init__(self, v: np.ndarray, f: np.ndarray, loops: list[np.ndarray]):
+    def __init__(self, v: np.ndarray, f: np.ndarray, loops: list[np.ndarray],
+                 polylines: list[_Polyline], corner_window: float):
         self.P = v.tolist()
         self.F = f.tolist()
         nv = len(self.P)
@@ -579,10 +702,16 @@ class _Remesher:
             self.vf[a].add(i)
             self.vf[b].add(i)
             self.vf[c].add(i)
+        self.pl = polylines
         self.vloop = [-1] * nv
-        for li, lp in enumerate(loops):
-            for x in lp.tolist():
+        self.vs = [0.0] * nv
+        self.vfix = [False] * nv
+        for li, (lp, pl) in enumerate(zip(loops, polylines)):
+            for k, x in enumerate(lp.tolist()):
                 self.vloop[x] = li
+                self.vs[x] = float(pl.s[k])
+            for k in pl.corners(corner_window, 50.0).tolist():
+                self.vfix[int(lp[k])] = True
         self.vb = [x >= 0 for x in self.vloop]
 
     # -- array views --------------------------------------------------------
@@ -605,7 +734,7 @@ class _Remesher:
     # -- split ----------------------------------------------------------------
     def split_long(self, hi: float) -> int:
         hi2 = hi * hi
-        P, F, vf, vb, vloop = self.P, self.F, self.vf, self.vb, self.vloop
+        P, F, vf = self.P, self.F, self.vf
         pv, fa = self.arrays()
         e = unique_edges(fa)
         l2 = ((pv[e[:, 0]] - pv[e[:, 1]]) ** 2).sum(1)
@@ -624,10 +753,11 @@ class _Remesher:
                 continue
             m = len(P)
             P.append([(pa[0] + pb[0]) * 0.5, (pa[1] + pb[1]) * 0.5, (pa[2] + pb[2]) * 0.5])
-            bnd = len(fs) == 1
-            vb.append(bnd)
-            vloop.append(vloop[a] if bnd else -1)
             vf.append(set())
+            self.vb.append(len(fs) == 1)
+            self.vloop.append(-1)
+            self.vs.append(0.0)
+            self.vfix.append(False)
             for fi in fs:
                 x, y, z = F[fi]
                 if (x == a and y == b) or (x == b and y == a):
@@ -636,6 +766,10 @@ class _Remesher:
                     u, w, c = y, z, x
                 else:
                     u, w, c = z, x, y
+                if len(fs) == 1:  # boundary edge: u -> w runs along the loop
+                    li = self.vloop[u]
+                    self.vloop[m] = li
+                    self.vs[m] = self.pl[li].mid(self.vs[u], self.vs[w])
                 F[fi] = [u, m, c]
                 g = len(F)
                 F.append([m, w, c])
@@ -656,17 +790,32 @@ class _Remesher:
 
     # -- collapse -------------------------------------------------------------
     def try_collapse(self, a: int, b: int, hi2: float, aspect_cap: float) -> bool:
-        P, F, vf, vb = self.P, self.F, self.vf, self.vb
+        """Collapse edge (a, b) if all checks pass; b is removed (after a possible swap)."""
+        P, F, vf, vb, vfix = self.P, self.F, self.vf, self.vb, self.vfix
         fa, fb = vf[a], vf[b]
         fs = fa & fb
         nf = len(fs)
         if nf == 0 or nf > 2:
             return False
-        if nf == 1:
+        s_new = None
+        if nf == 1:  # boundary edge: slide along the original boundary
             if not (vb[a] and vb[b]):
                 return False
-            pa, pb = P[a], P[b]
-            p = [(pa[0] + pb[0]) * 0.5, (pa[1] + pb[1]) * 0.5, (pa[2] + pb[2]) * 0.5]
+            if vfix[a] and vfix[b]:
+                return False
+            if vfix[b]:
+                a, b = b, a
+                fa, fb = fb, fa
+            if vfix[a]:
+                p = list(P[a])
+            else:
+                (fi,) = fs
+                t = F[fi]
+                i = t.index(a)
+                u, w = (a, b) if t[(i + 1) % 3] == b else (b, a)
+                pl = self.pl[self.vloop[a]]
+                s_new = pl.mid(self.vs[u], self.vs[w])
+                p = pl.at1(s_new)
         else:
             if vb[a] and vb[b]:
                 return False  # would pinch the boundary into a non-manifold vertex
@@ -696,9 +845,16 @@ class _Remesher:
         if (na & nb) != opp:
             return False  # link condition (vertices)
         if nf == 2:
+            # link condition (edges): c-d must not lie in both links, i.e. faces
+            # (a, c, d) and (b, c, d) must not both exist (they would merge)
             c, d = opp
-            if vf[c] & vf[d]:
-                return False  # link condition (edge c-d)
+            with_a = with_b = False
+            for fi in vf[c] & vf[d]:
+                t = F[fi]
+                with_a = with_a or a in t
+                with_b = with_b or b in t
+            if with_a and with_b:
+                return False
         for x in na | nb:
             if _d2(p, P[x]) > hi2:
                 return False
@@ -709,18 +865,14 @@ class _Remesher:
         for fi in rest:
             tri = F[fi]
             q = [P[x] for x in tri]
-            n0 = _tri_cross(q[0], q[1], q[2])
+            n0, asp0, t0 = _tri_aspect(q[0], q[1], q[2])
             q = [p if (x == a or x == b) else P[x] for x in tri]
             n1, asp, tw = _tri_aspect(q[0], q[1], q[2])
             dot = n0[0] * n1[0] + n0[1] * n1[1] + n0[2] * n1[2]
-            t0 = math.sqrt(n0[0] * n0[0] + n0[1] * n0[1] + n0[2] * n0[2])
             if tw <= 0 or dot <= cos_min * t0 * tw:
                 return False
-            if asp > aspect_cap:
-                l2 = max(_d2(P[tri[0]], P[tri[1]]), _d2(P[tri[1]], P[tri[2]]),
-                         _d2(P[tri[2]], P[tri[0]]))
-                if asp > l2 / t0:
-                    return False  # would create a worse sliver
+            if asp > aspect_cap and asp > asp0:
+                return False  # would create a (worse) sliver
         # perform: remove faces on the edge, rename b -> a
         for fi in fs:
             for x in F[fi]:
@@ -732,6 +884,8 @@ class _Remesher:
             fa.add(fi)
         vf[b] = set()
         P[a] = p
+        if s_new is not None:
+            self.vs[a] = s_new
         return True
 
     def collapse_short(self, lo: float, hi: float, aspect_cap: float) -> int:
@@ -774,7 +928,7 @@ class _Remesher:
         tg = F[g]
         j = tg.index(b)
         if tg[(j + 1) % 3] != a:
-            return None  # inconsistent orientation (should not happen)
+            return None  # inconsistent orientation (cannot happen for valid input)
         d = tg[(j + 2) % 3]
         if c == d or (vf[c] & vf[d]):
             return None
@@ -842,53 +996,68 @@ class _Remesher:
         return nflip
 
     # -- relaxation + projection -------------------------------------------
-    def relax_and_project(self, surf: _NearestPrimitive, loops: list[_NearestPrimitive],
-                          relax: bool = True):
+    def relax_and_project(self, surf: _SurfaceProjector, relax: bool = True):
         pv, fa = self.arrays()
         nv = pv.shape[0]
         used = np.zeros(nv, dtype=bool)
         used[fa.ravel()] = True
-        e, cnt = edge_face_counts(fa)
+        u, w, key, _ = _edge_keys(fa)
+        _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+        bh = cnt[inv] == 1
+        bu, bw = u[bh], w[bh]
         isb = np.zeros(nv, dtype=bool)
-        be = e[cnt == 1]
-        isb[be.ravel()] = True
+        isb[bu] = True
         self.vb = isb.tolist()
         new = pv.copy()
         if relax:
-            def nbr_mean(edges):
-                s = np.zeros((nv, 3))
-                for d in range(3):
-                    s[:, d] = (np.bincount(edges[:, 0], weights=pv[edges[:, 1], d], minlength=nv)
-                               + np.bincount(edges[:, 1], weights=pv[edges[:, 0], d], minlength=nv))
-                deg = np.bincount(edges.ravel(), minlength=nv).astype(np.float64)
-                return s / np.maximum(deg, 1)[:, None], deg
-            q, deg = nbr_mean(e)
+            first = np.unique(key, return_index=True)[1]
+            e = np.stack([np.minimum(u, w), np.maximum(u, w)], 1)[first]
+            s = np.zeros((nv, 3))
+            for d in range(3):
+                s[:, d] = (np.bincount(e[:, 0], weights=pv[e[:, 1], d], minlength=nv)
+                           + np.bincount(e[:, 1], weights=pv[e[:, 0], d], minlength=nv))
+            deg = np.bincount(e.ravel(), minlength=nv).astype(np.float64)
+            q = s / np.maximum(deg, 1)[:, None]
             vn = vertex_normals(pv, fa)
             dlt = q - pv
-            dlt -= vn * (dlt * vn).sum(1, keepdims=True)
-            inner = used & ~isb & (deg > 0)
+            dlt -= vn * (dlt * vn).sum(1, keepdims=True)  # tangential part only
+            inner = used & ~isb
             new[inner] = pv[inner] + dlt[inner]
-            qb, degb = nbr_mean(be)
-            bm = isb & (degb == 2)
-            new[bm] = qb[bm]
-        inner = np.flatnonzero(used & ~isb)
+        vloop = np.asarray(self.vloop, dtype=np.int64)
+        vloop[~isb] = -1
+        inner = np.flatnonzero(used & (vloop < 0))
         if inner.size:
             new[inner] = surf.project(new[inner])
-        vloop = np.asarray(self.vloop, dtype=np.int64)
-        bidx = np.flatnonzero(used & isb)
-        for li, lp in enumerate(loops):
-            sel = bidx[vloop[bidx] == li]
-            if sel.size:
-                new[sel] = lp.project(new[sel])
+        vs = np.asarray(self.vs, dtype=np.float64)
+        vfix = np.asarray(self.vfix, dtype=bool)
+        nxt = np.full(nv, -1, dtype=np.int64)
+        prv = np.full(nv, -1, dtype=np.int64)
+        nxt[bu] = bw
+        prv[bw] = bu
+        for li, pl in enumerate(self.pl):
+            sel = np.flatnonzero(used & (vloop == li))
+            if sel.size == 0:
+                continue
+            if relax:
+                mv = sel[~vfix[sel]]
+                dn = np.mod(vs[nxt[mv]] - vs[mv], pl.T)
+                dp = np.mod(vs[mv] - vs[prv[mv]], pl.T)
+                vs[mv] = np.mod(vs[mv] + 0.5 * (dn - dp), pl.T)
+            new[sel] = pl.at(vs[sel])
+        self.vs = vs.tolist()
         self.P = new.tolist()
 
     # -- final quality pass -----------------------------------------------
-    def fix_slivers(self, max_aspect: float, hi2: float) -> int:
+    def fix_slivers(self, max_aspect: float, hi2: float, surf: _SurfaceProjector) -> int:
+        """Flip or collapse faces with aspect > max_aspect or folded against the surface."""
         total = 0
         for _ in range(20):
             pv, fa = self.arrays()
             fids = [i for i, x in enumerate(self.F) if x is not None]
             asp = aspect_ratios(pv, fa)
+            _, ref_n = surf.project(pv[fa].mean(1), return_normals=True)
+            folded = (face_normals(pv, fa) * ref_n).sum(1) < 0
+            asp[folded] = np.inf
             bad = np.flatnonzero(asp > max_aspect)
             if bad.size == 0:
                 break
@@ -902,10 +1071,10 @@ class _Remesher:
                     continue
                 q = [P[x] for x in tri]
                 _, asp_now, _ = _tri_aspect(q[0], q[1], q[2])
-                if asp_now <= max_aspect:
+                if asp_now <= max_aspect and not folded[k]:
                     continue
-                edges = sorted(((_d2(q[i], q[(i + 1) % 3]), tri[i], tri[(i + 1) % 3])
-                                for i in range(3)))
+                edges = sorted((_d2(q[i], q[(i + 1) % 3]), tri[i], tri[(i + 1) % 3])
+                               for i in range(3))
                 _, u, w = edges[-1]
                 s = self._flip_setup(u, w)
                 if s is not None and self._flip_valence_ok(u, w):
@@ -934,14 +1103,17 @@ def remesh_isotropic(vertices: np.ndarray, faces: np.ndarray, target_edge: float
     length L in metres.  Each iteration splits edges > 4/3 L, collapses edges
     < 4/5 L (link condition, no new edge > 4/3 L, no normal flips, boundary vertices
     only collapse along the boundary), flips edges towards valence 6 (interior) / 4
-    (boundary), relaxes tangentially (boundary vertices along the boundary) and
-    projects onto the original surface (interior vertices onto its triangles,
-    boundary vertices onto their original boundary polyline).  A final pass removes
-    triangles with aspect ratio > 10 where possible.
+    (boundary), relaxes tangentially and projects back: interior vertices onto the
+    nearest point of the original triangles, boundary vertices onto their original
+    boundary loop (they slide along it by arc length, so they never leave or
+    reorder on it; boundary corners sharper than 50 degrees at the scale of L are
+    pinned).  A final pass removes triangles with aspect ratio > 6 where possible.
 
     The input is checked with :func:`validate_mesh` (errors start with ``where``).
-    Returns (V (N', 3) float64, F (F', 3) int64); orientation and the number of
-    boundary loops are preserved, unreferenced input vertices are dropped.
+    Returns (V (N', 3) float64, F (F', 3) int64) that passes validate_mesh, with the
+    input's orientation and number of boundary loops; unreferenced input vertices are
+    dropped.  MeshError if target_edge is not a positive length or is so coarse for
+    this mesh that a valid result (aspect ratio <= 10) cannot be produced.
     """
     validate_mesh(vertices, faces, where)
     try:
@@ -952,31 +1124,41 @@ def remesh_isotropic(vertices: np.ndarray, faces: np.ndarray, target_edge: float
     if not (math.isfinite(L) and L > 0):
         raise MeshError(f"{where}: target_edge is {target_edge!r}; expected a positive "
                         f"finite length in metres")
-    if int(iterations) != iterations or iterations < 0:
+    try:
+        n_iter = int(iterations)
+    except (TypeError, ValueError):
+        n_iter = -1
+    if n_iter != iterations or n_iter < 0:
         raise MeshError(f"{where}: iterations is {iterations!r}; expected an integer >= 0")
     v0, f0, _ = _compact(np.asarray(vertices, dtype=np.float64), _as_faces(faces))
     loops = boundary_loops(f0)
-    surf = _NearestPrimitive([v0[f0[:, 0]], v0[f0[:, 1]], v0[f0[:, 2]]])
-    loop_proj = [_NearestPrimitive([v0[lp], v0[np.roll(lp, -1)]]) for lp in loops]
+    surf = _SurfaceProjector(v0, f0)
+    polylines = [_Polyline(v0[lp]) for lp in loops]
 
     hi = 4.0 / 3.0 * L
     lo = 4.0 / 5.0 * L
     aspect_cap = 6.0
-    m = _Remesher(v0, f0, loops)
-    for _ in range(int(iterations)):
+    m = _Remesher(v0, f0, loops, polylines, corner_window=L)
+    for _ in range(n_iter):
         m.split_long(hi)
         m.collapse_short(lo, hi, aspect_cap)
         m.compact_faces()
         m.flip_valence(aspect_cap)
-        m.relax_and_project(surf, loop_proj)
+        m.relax_and_project(surf)
     for _ in range(3):
-        if m.fix_slivers(6.0, hi * hi) == 0:
+        if m.fix_slivers(aspect_cap, hi * hi, surf) == 0:
             break
-        m.relax_and_project(surf, loop_proj, relax=False)
+        m.relax_and_project(surf, relax=False)
     pv, fa = m.arrays()
     v_out, f_out, _ = _compact(pv, fa)
-    validate_mesh(v_out, f_out, f"{where} (remeshed)")
-    if len(boundary_loops(f_out)) != len(loops):
-        raise MeshError(f"{where}: remeshing changed the number of boundary loops from "
-                        f"{len(loops)} to {len(boundary_loops(f_out))}; expected it unchanged")
+    out_where = f"{where} (remeshed with target_edge {L:g} m)"
+    worst = float(aspect_ratios(v_out, f_out).max())
+    if not worst <= 10.0:
+        raise MeshError(f"{out_where}: a face has aspect ratio {worst:.3g}; expected <= 10 "
+                        f"(target_edge too coarse for this mesh?)")
+    validate_mesh(v_out, f_out, out_where)
+    n_loops = len(boundary_loops(f_out))
+    if n_loops != len(loops):
+        raise MeshError(f"{out_where}: remeshing changed the number of boundary loops from "
+                        f"{len(loops)} to {n_loops}; expected it unchanged")
     return v_out, f_out.astype(np.int64)

@@ -22,7 +22,7 @@ from ..energy import ContactSet, StepInputs
 from ..errors import PicaError
 import os
 
-from .energy import ClothKernels, P_WIN
+from .energy import ClothKernels
 
 DEBUG = bool(os.environ.get("PICA_TI_DEBUG_NEWTON"))
 
@@ -182,32 +182,30 @@ class ImplicitEulerStepper(Stepper):
 
     def _newton(self, K: ClothKernels, x0: np.ndarray, rep: StepReport) -> np.ndarray:
         K.set_x(x0)
-        K._pin()
+        K.pin()
         E = K.energy()
         for it in range(self.newton_iters):
             K._gradient(1)
             K._hessian()
             rep.cg += K.pcg(self.cg_iters, self.cg_tol)
-            K._dir_stats()
-            gdx = float(K.s0[None])
-            step_max = float(K.s3[None])
+            gdx, step_max = K.dir_stats()
             rep.newton += 1
             if not gdx < 0:  # not a descent direction (should not happen with a PSD Hessian)
                 break
-            K._save_x0()
+            K.save_x0()
             if DEBUG:
                 print(f"  newton {it}: E={E:.6e} g.dx={gdx:.3e} |dx|max={step_max:.3e}")
             alpha = 1.0
             accepted = False
             for _ in range(30):
-                K._trial(alpha)
+                K.trial(alpha)
                 E_new = K.energy()
                 if E_new <= E + 1e-4 * alpha * gdx:
                     accepted = True
                     break
                 alpha *= 0.5
             if not accepted:
-                K._trial(0.0)  # keep the last iterate: never increase the energy
+                K.trial(0.0)  # keep the last iterate: never increase the energy
                 break
             E = E_new
             if alpha * step_max < self.tol:

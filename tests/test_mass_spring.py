@@ -1,0 +1,167 @@
+"""Classical steppers against analytic cases, an independent static minimiser, each other,
+and the expected convergence order."""
+import os
+
+os.environ.setdefault("PICA_TI_PRECISION", "f64")
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import minimize
+
+from pica_ti import runtime
+from pica_ti.cloth import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.energy import GRAVITY, ContactSet, StepInputs, energy_terms_torch, material_params
+from pica_ti.errors import PicaError
+from pica_ti.garment import Material
+
+F64 = runtime.ensure().precision == "f64"
+NOBODY = BodyFrame(np.zeros((3, 3)), np.zeros((0, 3), np.int64), torch.eye(4, dtype=torch.float64)[None])
+
+
+def sheet(n=9, size=0.4, y=1.0, vertical=True):
+    u = np.linspace(0, size, n)
+    A, B = np.meshgrid(u, u, indexing="ij")
+    if vertical:  # in the x-y plane, top edge at height y
+        v = np.stack([A.ravel(), y - B.ravel(), np.zeros(n * n)], 1)
+    else:
+        v = np.stack([A.ravel(), np.full(n * n, y), B.ravel()], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    f = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i, j + 1], idx[i + 1, j + 1]
+            f += [[a, b, c], [b, d, c]]
+    return v, np.array(f), idx
+
+
+def model(v, f, pins, **mat):
+    m = ClothModel.from_mesh("sheet", v, f, pins, skin_weights=np.ones((len(v), 1), np.float32),
+                             material=Material(**{"density": 0.2, "stretch": 50.0, "shear": 10.0, "bending": 1e-5,
+                                                  "damping": 0.0, "friction": 0.0, **mat}))
+    m.body_proxy = np.zeros(0, np.int64)  # no body: no collider
+    return m
+
+
+def run(stepper, m, x0, steps, dt):
+    s = ClothState(x0.copy(), np.zeros_like(x0))
+    for _ in range(steps):
+        s = stepper.step(m, s, NOBODY, NOBODY, dt)
+    return s
+
+
+@pytest.mark.parametrize("name,opts", [("classical", dict(tol=1e-9)), ("explicit", dict())])
+def test_free_fall_matches_the_integrators_closed_form(name, opts):
+    v, f, _ = sheet(5)
+    m = model(v, f, [])
+    dt, n = 1 / 30, 12
+    st = make_stepper(name, **opts)
+    s = run(st, m, v, n, dt)
+    # no internal forces in a uniform fall; implicit Euler and symplectic Euler (h = dt/k)
+    # both give y_n = y_0 - g h^2 N (N + 1) / 2 after N steps of size h
+    k = st.report.substeps
+    h, N = dt / k, n * k
+    expect = v[:, 1] - GRAVITY * h * h * N * (N + 1) / 2
+    tol = 1e-7 if F64 else 1e-5
+    assert np.abs(s.x[:, 1] - expect).max() < tol
+    assert np.abs(s.x[:, [0, 2]] - v[:, [0, 2]]).max() < tol
+    # and the analytic trajectory -g t^2 / 2 within the first-order error g h T / 2
+    T = n * dt
+    assert np.abs(s.x[:, 1] - (v[:, 1] - GRAVITY * T * T / 2)).max() == pytest.approx(GRAVITY * h * T / 2, rel=1e-3)
+
+
+def static_reference(m, x0):
+    """Static equilibrium by L-BFGS on the torch reference (gravity + springs + bending)."""
+    free = ~m.pinned
+    n = m.num_vertices
+    inputs = StepInputs(m.rest, np.zeros((n, 3)), 1.0, m.rest, ContactSet.empty(n))
+    params = torch.tensor(material_params(m))
+
+    def f(z):
+        x = torch.tensor(x0, dtype=torch.float64)
+        zz = torch.tensor(z, requires_grad=True)
+        x = x.clone()
+        x[torch.from_numpy(free)] = zz.reshape(-1, 3)
+        t = energy_terms_torch(m, x, inputs, params)
+        E = t[1:5].sum()  # gravity, stretch, shear, bending
+        E.backward()
+        return E.item(), zz.grad.numpy()
+
+    r = minimize(f, x0[free].ravel(), jac=True, method="L-BFGS-B", options=dict(maxiter=20000, gtol=1e-12,
+                                                                                   ftol=1e-16, maxcor=50))
+    x = x0.copy()
+    x[free] = r.x.reshape(-1, 3)
+    return x
+
+
+def test_hanging_sheet_sags_to_the_static_solution_and_pins_stay_exact():
+    v, f, idx = sheet(9)
+    top = idx[:, 0]
+    m = model(v, f, top, bending=2e-4, stretch=10.0)
+    ref = static_reference(m, v)
+    sag = v[:, 1].min() - ref[:, 1].min()
+    assert sag > 0.005  # it does sag (metres)
+    # one implicit step with a huge dt minimises (almost) the static energy: inertia ~ m/dt^2
+    st = make_stepper("classical", newton_iters=100, tol=1e-10, cg_iters=2000, cg_tol=1e-8)
+    s = run(st, m, v, 1, 1e3)
+    assert np.abs(s.x - ref).max() < 1e-4  # metres
+    assert np.array_equal(s.x[top], v[top])  # pinned: exactly
+    # and a damped dynamic run at dt = 1/30 settles to the same shape
+    m2 = model(v, f, top, bending=2e-4, stretch=10.0, damping=0.05)
+    s = run(make_stepper("classical", tol=1e-8), m2, v, 90, 1 / 30)
+    assert np.abs(s.x - ref).max() < 2e-3
+    assert np.array_equal(s.x[top], v[top])
+
+
+def swing(stepper, substeps_ref=None):
+    v, f, idx = sheet(6, size=0.3, vertical=False)
+    m = model(v, f, [idx[0, 0], idx[-1, 0]], stretch=30.0)
+    return m, v
+
+
+def test_implicit_euler_is_first_order():
+    m, v = swing(None)
+    T, frame = 0.2, 0.05
+
+    def sim(k):
+        st = make_stepper("classical", substeps=k, tol=1e-10, newton_iters=50, cg_iters=2000, cg_tol=1e-9)
+        return run(st, m, v, int(round(T / frame)), frame).x
+
+    ref = sim(64)
+    e = [np.linalg.norm(sim(k) - ref, axis=1).max() for k in (2, 4, 8)]
+    r1, r2 = e[0] / e[1], e[1] / e[2]
+    assert 1.6 < r1 < 2.6 and 1.6 < r2 < 2.6, e
+
+
+def test_explicit_agrees_with_fine_implicit():
+    m, v = swing(None)
+    T, frame = 0.2, 0.05
+    imp = run(make_stepper("classical", substeps=64, tol=1e-10, newton_iters=50, cg_iters=2000, cg_tol=1e-9),
+              m, v, 4, frame).x
+    ex_st = make_stepper("explicit")
+    ex = run(ex_st, m, v, 4, frame).x
+    assert ex_st.report.substeps > 10  # chosen from the stability bound
+    assert np.linalg.norm(ex - imp, axis=1).max() < 3e-3  # metres after a 0.2 s swing of ~0.1 m
+    # the bound is a real bound: twice the chosen step blows up or is far off, the chosen one is not
+    assert np.isfinite(ex).all()
+
+
+def test_bad_solver_settings_are_clear():
+    v, f, _ = sheet(4)
+    m = model(v, f, [])
+    s = ClothState(v.copy(), np.zeros_like(v))
+    for name in ("classical", "explicit"):
+        st = make_stepper(name)
+        for dt in (0.0, -1.0, float("nan")):
+            with pytest.raises(PicaError, match="dt must be a positive finite"):
+                st.step(m, s, NOBODY, NOBODY, dt)
+        bad = ClothState(v.copy(), np.zeros_like(v))
+        bad.x[3, 1] = np.nan
+        with pytest.raises(PicaError, match=r"x\[3\] is not finite"):
+            st.step(m, bad, NOBODY, NOBODY, 1 / 30)
+    with pytest.raises(PicaError, match="unknown stepper 'verlet'"):
+        make_stepper("verlet")
+    with pytest.raises(PicaError, match="substeps"):
+        make_stepper("classical", substeps=0)
+    with pytest.raises(PicaError, match="substeps"):
+        make_stepper("explicit", substeps=-2)

@@ -245,7 +245,14 @@ def template_params(template: str, params: dict | None, where: str) -> dict:
         if k not in out:
             raise SceneError(f"{where}.params: unknown key {k!r} for template {template!r} "
                              f"(expected one of {', '.join(out)})")
-        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val <= 0:
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+            raise SceneError(f"{where}.params.{k}: expected a positive number, got {val!r}")
+        if k == "ease" and template in ("tshirt", "pants"):
+            # a cut garment may start inside the body (a hard case); it is pushed out before
+            # the first step
+            if not -0.02 <= val <= 0.1:
+                raise SceneError(f"{where}.params.ease: expected a number in [-0.02, 0.1] m, got {val!r}")
+        elif val <= 0:
             raise SceneError(f"{where}.params.{k}: expected a positive number, got {val!r}")
         out[k] = float(val)
     if out["edge_length"] < 0.005:

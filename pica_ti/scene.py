@@ -108,6 +108,7 @@ class GarmentSpec:
     edge_length: float | None
     material: "object"
     where: str
+    stepper: str | None = None
 
 
 @dataclass
@@ -270,7 +271,8 @@ def load_scene(path: str | Path) -> Scene:
     garments, names = [], set()
     for i, gd in enumerate(graw):
         w = f"garments[{i}]"
-        g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material"))
+        g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material",
+                                  "stepper"))
         if g.has("template") == g.has("mesh"):
             raise SceneError(f"{file}: {w}: give exactly one of 'template' or 'mesh'")
         template = g.string("template", None, TEMPLATES) if g.has("template") else None
@@ -301,7 +303,8 @@ def load_scene(path: str | Path) -> Scene:
             if edge and pins != "top":
                 raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
                                            "given by index (use pins: top)")
-        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}"))
+        gstep = g.string("stepper", None, tuple(sorted(STEPPERS))) if g.has("stepper") else None
+        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep))
 
     m = _Reader(top.raw("motion", {"name": "rest"}), file, "motion", ("name", "file", "params", "speed"))
     if m.has("name") == m.has("file"):

@@ -32,7 +32,7 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
               progress: bool = True) -> SimulationResult:
     """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state)."""
     stepper_name = stepper or scene.stepper
-    step = make_stepper(stepper_name, substeps=scene.substeps)
+    steppers = {}
     n = frames or scene.frames
     if n < 1:
         raise PicaError(f"frames must be >= 1, got {n}")
@@ -50,36 +50,56 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     faces = body.faces.numpy()
     frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
     models = [ClothModel.from_garment(g) for g in garments]
-    if stepper_name != "skinned":
-        for m in models:
+    # a garment may name its own stepper (a tight shirt that LBS serves needs no simulation)
+    names = [spec.stepper or stepper_name for spec in scene.garments]
+    for m, name in zip(models, names):
+        if name not in steppers:
+            steppers[name] = make_stepper(name, substeps=scene.substeps)
+        if name != "skinned":  # a collision proxy only for simulated cloth, only where it can reach
             m.body_proxy = body_proxy_faces(m, G, body_x, faces)
     states = []
-    for m in models:
+    q0 = None
+    for m, name in zip(models, names):
         x0 = m.skinned(G[0])
+        if name != "skinned":
+            # cloth that starts inside the body or within eps of it is pushed out first (a
+            # motion file need not start at the rest pose the garment was fitted to)
+            from .garment import MIN_CLEARANCE, _push_out
+            from .geometry import TriangleMeshQuery
+
+            q0 = q0 or TriangleMeshQuery(body_x[0], faces)
+            moved = _push_out(x0, q0, MIN_CLEARANCE)
+            x0 = np.where(m.pinned[:, None], x0, moved)
         states.append(ClothState(x0, np.zeros_like(x0)))
     traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}
     per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, body_x[0], faces)]
                  for m, s in zip(models, states)}
-    step_time = 0.0
+    step_times = []
     bar = tqdm(range(1, n), desc=f"{scene.name} [{stepper_name}]", unit="frame", disable=not progress or n < 2)
     for t in bar:
+        spent = 0.0
         for i, m in enumerate(models):
             t0 = time.perf_counter()
-            new = step.step(m, states[i], frames_b[t - 1], frames_b[t], dt)
-            step_time += time.perf_counter() - t0
+            new = steppers[names[i]].step(m, states[i], frames_b[t - 1], frames_b[t], dt)
+            spent += time.perf_counter() - t0
             per_frame[m.name].append(frame_metrics(states[i].x, new.x, dt, m.edges, m.rest_lengths,
                                                    body_x[t], faces))
             states[i] = new
             traj[m.name].append(new.x.copy())
-    steps = max(n - 1, 1)
+        step_times.append(spent)
+    # the first step compiles Taichi kernels (or loads them from the cache): reported apart
+    timed = step_times[1:] if len(step_times) > 1 else step_times
     summary = {"scene": scene.name, "frames": n, "stepper": stepper_name, "fps": scene.fps,
-               "ms_per_frame": 1000.0 * step_time / steps}
+               "ms_per_frame": 1000.0 * float(np.mean(timed)) if timed else 0.0,
+               "first_step_ms": 1000.0 * step_times[0] if step_times else 0.0}
     all_frames = [d for name in per_frame for d in per_frame[name]]
     summary.update(summarise(all_frames))
     summary["garments"] = {}
     for m in models:
         s = summarise(per_frame[m.name])
         s.update(vertices=m.num_vertices, faces=int(len(m.faces)), pinned=int(m.pinned.sum()),
+                 stepper=names[models.index(m)],
+                 body_proxy_faces=None if m.body_proxy is None else int(len(m.body_proxy)),
                  per_frame=per_frame[m.name])
         summary["garments"][m.name] = s
     summary["body_vertices"] = int(body_x.shape[1])

@@ -48,7 +48,8 @@ class _BodyContacts:
     """Per-garment body collider over the garment's body proxy faces."""
 
     def __init__(self, model: ClothModel, body_faces: np.ndarray, num_body_vertices: int):
-        faces = np.asarray(body_faces).reshape(-1, 3)
+        self.all_faces = np.asarray(body_faces).reshape(-1, 3)
+        faces = self.all_faces
         if model.body_proxy is not None:
             faces = faces[model.body_proxy]
         self.faces = faces
@@ -59,20 +60,36 @@ class _BodyContacts:
             self.collider = BodyCollider(faces, num_body_vertices)
 
     def contacts(self, x: np.ndarray, body_now: np.ndarray, body_next: np.ndarray, s: ContactSettings,
-                 free: np.ndarray) -> ContactSet:
-        """Contacts of points x (N,3) against the body at ``body_next`` (V,3); the contact
-        point's motion is measured from ``body_now``."""
+                 free: np.ndarray, track: bool = True) -> ContactSet:
+        """Contacts of points x (N,3) for a step that moves the body from ``body_now`` to
+        ``body_next`` (V,3).
+
+        track=True (start of a step): the nearest body point is found on ``body_now``, where
+        x is known to be outside, and carried with the body surface to ``body_next`` (same
+        face and barycentric coordinates; normal of the moved surface). A fast limb then
+        pushes the cloth along with it instead of passing through it between two frames
+        (HOOD's supplement reports the same: correspondences from time t).
+        track=False: nearest points on ``body_next`` itself (for a solution at the end of
+        the step)."""
+        from .. import mesh_ops
+
         if self.collider is None:
             return ContactSet.empty(len(x))
-        self.collider.update(body_next)
+        self.collider.update(body_now if track else body_next)
         q = self.collider.query(x, s.radius)
         act = (q["face"] >= 0) & free
-        n = len(x)
-        point = np.where(act[:, None], q["point"], 0.0)
-        normal = np.where(act[:, None], q["normal"], 0.0)
         tri = self.faces[np.maximum(q["face"], 0)]
-        prev = np.einsum("nk,nkj->nj", q["bary"], body_now[tri])
-        motion = np.where(act[:, None], q["point"] - prev, 0.0)
+        p0 = np.einsum("nk,nkj->nj", q["bary"], body_now[tri])
+        p1 = np.einsum("nk,nkj->nj", q["bary"], body_next[tri])
+        if track:
+            vn = mesh_ops.vertex_normals(body_next, self.all_faces)
+            normal = np.einsum("nk,nkj->nj", q["bary"], vn[tri])
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
+        else:
+            normal = q["normal"]
+        point = np.where(act[:, None], p1, 0.0)
+        normal = np.where(act[:, None], normal, 0.0)
+        motion = np.where(act[:, None], p1 - p0, 0.0)
         gap = np.einsum("ij,ij->i", x - point, normal)
         lam = np.where(act, 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2, 0.0)
         return ContactSet(point, normal, act, lam, motion)
@@ -112,8 +129,9 @@ class ImplicitEulerStepper(Stepper):
 
     name = "classical"
 
-    def __init__(self, newton_iters: int = 10, tol: float = 1e-4, cg_iters: int = 200, cg_tol: float = 1e-3,
-                 substeps: int | str = 1, contact: ContactSettings | None = None, contact_passes: int = 2):
+    def __init__(self, newton_iters: int = 4, tol: float = 1e-4, cg_iters: int = 64, cg_tol: float = 1e-3,
+                 substeps: int | str = 1, contact: ContactSettings | None = None, contact_passes: int = 2,
+                 first_pass_iters: int | None = 2):
         for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
@@ -127,6 +145,8 @@ class ImplicitEulerStepper(Stepper):
         self.substeps = substeps
         self.contact = contact or ContactSettings()
         self.contact_passes = contact_passes
+        # the first contact pass only predicts where the cloth goes; the last one converges
+        self.first_pass_iters = newton_iters if first_pass_iters is None else min(first_pass_iters, newton_iters)
         self.cache = _Cache()
         self.report = StepReport()
 
@@ -155,36 +175,42 @@ class ImplicitEulerStepper(Stepper):
         return out
 
     def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep):
+        """One implicit step. Pass 1 takes the contacts of x_t and no friction; pass 2 (if
+        there is friction or the solution reached new contacts) re-takes the contacts at the
+        pass-1 solution and lags the friction's normal force from there. Lagging it from x_t
+        instead would charge friction with the penalty of a body that moved into the cloth
+        during the frame (hundreds of newtons on a gram of cloth) and glue the cloth to it."""
         s = self.contact
         free = ~model.pinned
         x = x_t + dt * v_t
         x[model.pinned] = pin[model.pinned]
         cset = contacts.contacts(x_t, body0, body1, s, free)
+        mu = model.material.friction
         for p in range(self.contact_passes):
-            inputs = StepInputs(x_t, v_t, dt, pin, cset, s.kappa, s.eps, s.eps_u,
-                                model.material.damping, model.material.friction)
+            lagged = p > 0 and mu > 0
+            if not lagged:
+                cset.lam[:] = 0.0
+            inputs = StepInputs(x_t, v_t, dt, pin, cset, s.kappa, s.eps, s.eps_u, model.material.damping,
+                                mu if lagged else 0.0)
             K.set_inputs(inputs)
-            x = self._newton(K, x, rep)
+            last = p + 1 == self.contact_passes
+            x = self._newton(K, x, rep, self.newton_iters if last else self.first_pass_iters)
             rep.passes = p + 1
             if p + 1 == self.contact_passes:
                 break
-            new = contacts.contacts(x, body0, body1, s, free)
+            new = contacts.contacts(x, body0, body1, s, free, track=False)
             gap = np.einsum("ij,ij->i", x - new.point, new.normal)
-            # a second pass only if the solution reached contacts the first pass did not see
             fresh = new.active & ~cset.active & (gap < s.eps)
-            if not fresh.any():
+            if mu == 0 and not fresh.any():
                 break
-            keep = cset.active & ~fresh
-            # lagged friction force from the first pass stays for old contacts
-            new.lam[keep] = cset.lam[keep]
-            cset = new
+            cset = new  # its lam is the penalty force at the pass-1 solution
         return x
 
-    def _newton(self, K: ClothKernels, x0: np.ndarray, rep: StepReport) -> np.ndarray:
+    def _newton(self, K: ClothKernels, x0: np.ndarray, rep: StepReport, iters: int) -> np.ndarray:
         K.set_x(x0)
         K.pin()
         E = K.energy()
-        for it in range(self.newton_iters):
+        for it in range(iters):
             K._gradient(1)
             K._hessian()
             rep.cg += K.pcg(self.cg_iters, self.cg_tol)
@@ -208,6 +234,8 @@ class ImplicitEulerStepper(Stepper):
                 K.trial(0.0)  # keep the last iterate: never increase the energy
                 break
             E = E_new
+            if DEBUG:
+                print(f"    alpha={alpha} step={alpha*step_max:.2e} cg={K.cg[3]}")
             if alpha * step_max < self.tol:
                 break
         rep.energy = E

@@ -1,0 +1,46 @@
+"""Every hard-case scene under scenes/hard/ with the classical (implicit) stepper: no NaN or
+Inf, max speed under 20 m/s, under 1% of cloth vertices inside the body, stretch under 1.5."""
+import math
+import os
+
+os.environ.setdefault("PICA_TI_PRECISION", "f64")
+
+from pathlib import Path
+
+import pytest
+
+from pica_ti.scene import SCENE_DIR, load_scene
+from pica_ti.simulate import run_scene
+
+HARD = sorted((SCENE_DIR / "hard").glob("*.yaml"))
+FRAMES = 30  # one second at 30 fps (the 15 fps case: two seconds)
+
+
+@pytest.mark.parametrize("path", HARD, ids=lambda p: p.stem)
+def test_hard_case_stays_stable(path):
+    scene = load_scene(path)
+    res = run_scene(scene, "classical", min(FRAMES, scene.frames), progress=False)
+    m = res.metrics
+    assert m["garments"], "a hard case has a garment"
+    assert not m["any_nan"]
+    for x in res.garments.values():
+        assert all(math.isfinite(v) for v in x.ravel()[:: max(1, x.size // 1000)])
+    assert m["max_speed"] < 20.0
+    assert m["penetration_fraction_max"] < 0.01
+    assert m["stretch_max"] < 1.5
+
+
+def test_hard_scenes_cover_the_issue_list():
+    names = {p.stem for p in HARD}
+    assert {"dt_15", "stiff_10x", "soft_10x", "spin_3rps", "jump_3g", "arms_through_skirt", "inside_5mm",
+            "needles", "light_fabric", "heavy_fabric"} <= names
+    from pica_ti import mesh_ops
+    import trimesh
+    import numpy as np
+
+    m = trimesh.load(SCENE_DIR / "hard" / "meshes" / "needle_skirt.obj", process=False, force="mesh")
+    assert (mesh_ops.aspect_ratios(np.asarray(m.vertices), np.asarray(m.faces)) > 50).sum() >= 20
+    s = load_scene(SCENE_DIR / "hard" / "spin_3rps.yaml")
+    assert s.motion["params"]["rate"] == 3.0
+    s = load_scene(SCENE_DIR / "hard" / "dt_15.yaml")
+    assert s.fps == 15

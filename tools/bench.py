@@ -1,0 +1,55 @@
+#!/usr/bin/env python
+"""Benchmarks: speed against error of the cloth solvers, and the Gaussian splatter.
+
+    python tools/bench.py --out bench.json [--quick] [--only cloth|splat] [--sizes 1k,5k]
+
+Writes machine-readable JSON (atomically) and prints a table. Timings are of this machine;
+the JSON's "machine" block says which.
+"""
+import argparse
+import sys
+
+
+def table(rows, cols):
+    head = " | ".join(cols)
+    lines = [head, " | ".join("---" for _ in cols)]
+    for r in rows:
+        lines.append(" | ".join(f"{r[c]:.2f}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols))
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
+    ap.add_argument("--only", choices=("cloth", "splat"))
+    ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
+    args = ap.parse_args(argv)
+
+    from pica_ti.export import atomic_write_json
+
+    result = {}
+    if args.only in (None, "cloth"):
+        from pica_ti.bench_cloth import run_cloth_benchmark
+
+        sizes = args.sizes.split(",") if args.sizes else None
+        result["cloth"] = run_cloth_benchmark(quick=args.quick, sizes=sizes)
+        atomic_write_json(args.out, result)  # keep what is done if the splat part is interrupted
+        print(table(result["cloth"]["rows"], ["size", "vertices", "setting", "ms_per_frame", "fps",
+                                              "step_err_mean_mm", "step_err_max_mm", "rollout_err_mean_mm",
+                                              "rollout_err_max_mm", "penetration_fraction_max"]))
+    if args.only in (None, "splat"):
+        try:
+            from pica_ti.bench_splat import run_splat_benchmark
+        except ImportError as e:
+            print(f"splat benchmark not available: {e}", file=sys.stderr)
+        else:
+            result["splat"] = run_splat_benchmark(quick=args.quick)
+            atomic_write_json(args.out, result)
+    atomic_write_json(args.out, result)
+    print(f"-> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

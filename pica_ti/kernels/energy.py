@@ -332,7 +332,38 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
             red[0][None] += ti.cast(grad[v].dot(dx[v]), ti.f64)
             ti.atomic_max(red[3][None], ti.cast(dx[v].norm(), ti.f64))
 
-    return dict(energy=energy, gradient=gradient, hessian=hessian, matvec=matvec_k, pcg_start=pcg_start,
+    @ti.kernel
+    def assemble(A: ti.types.sparse_matrix_builder(), ns: ti.i32, nh: ti.i32, n: ti.i32, spr: I2, Hs: Mf,
+                 hin: I4, hg: Vf, hc: Sf, pinned: If, D: Mf):
+        """Triplets of the PSD Hessian on the free DOFs (identity rows for pinned ones)."""
+        for e in range(ns):
+            i, j = spr[e][0], spr[e][1]
+            wi = 1.0 - pinned[i]
+            wj = 1.0 - pinned[j]
+            H = Hs[e]
+            for r in ti.static(range(3)):
+                for c in ti.static(range(3)):
+                    A[3 * i + r, 3 * i + c] += wi * H[r, c]
+                    A[3 * j + r, 3 * j + c] += wj * H[r, c]
+                    A[3 * i + r, 3 * j + c] += -wi * wj * H[r, c]
+                    A[3 * j + r, 3 * i + c] += -wi * wj * H[r, c]
+        for h in range(nh):
+            ids = hin[h]
+            for a in ti.static(range(4)):
+                for b in ti.static(range(4)):
+                    w = hc[h] * (1.0 - pinned[ids[a]]) * (1.0 - pinned[ids[b]])
+                    ga = hg[4 * h + a]
+                    gb = hg[4 * h + b]
+                    for r in ti.static(range(3)):
+                        for c in ti.static(range(3)):
+                            A[3 * ids[a] + r, 3 * ids[b] + c] += w * ga[r] * gb[c]
+        for v in range(n):
+            p = ti.cast(pinned[v], real)
+            for r in ti.static(range(3)):
+                for c in ti.static(range(3)):
+                    A[3 * v + r, 3 * v + c] += (1.0 - p) * D[v][r, c] + (p if r == c else 0.0)
+
+    return dict(assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, matvec=matvec_k, pcg_start=pcg_start,
                 pcg_block=pcg_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
 
@@ -501,6 +532,29 @@ class ClothKernels:
             if self.cg[2] != 0.0:
                 break
         return int(self.cg[3])
+
+    def direct(self) -> int:
+        """Solve H dx = -grad by sparse Cholesky (Taichi's Eigen LLT); the pattern is analysed
+        once per garment. Returns 1 (one 'iteration'), or 0 if the factorisation failed."""
+        n3 = 3 * self.N
+        if getattr(self, "_builder", None) is None:
+            cap = 36 * self.NS + 144 * self.H + 9 * self.N + 16
+            self._builder = ti.linalg.SparseMatrixBuilder(n3, n3, max_num_triplets=cap, dtype=runtime.real())
+            self._solver = None
+            self._rhs = ti.ndarray(runtime.real(), shape=n3)
+        self.k["assemble"](self._builder, self.NS, self.H, self.N, self.spr, self.Hs, self.hin, self.hg, self.hc,
+                           self.pinned, self.D)
+        A = self._builder.build()
+        if self._solver is None:
+            self._solver = ti.linalg.SparseSolver(solver_type="LLT", dtype=runtime.real())
+            self._solver.analyze_pattern(A)
+        self._solver.factorize(A)
+        self._rhs.from_numpy(-self.grad.to_numpy().reshape(-1))
+        dx = self._solver.solve(self._rhs).to_numpy().reshape(self.N, 3)
+        if not np.isfinite(dx).all():
+            return 0
+        self.dx.from_numpy(dx.astype(self.np_real))
+        return 1
 
     def save_x0(self) -> None:
         self.k["copy"](self.N, self.x, self.x0)

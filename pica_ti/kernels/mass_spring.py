@@ -131,7 +131,7 @@ class ImplicitEulerStepper(Stepper):
 
     def __init__(self, newton_iters: int = 4, tol: float = 1e-4, cg_iters: int = 64, cg_tol: float = 1e-3,
                  substeps: int | str = 1, contact: ContactSettings | None = None, contact_passes: int = 2,
-                 first_pass_iters: int | None = 2):
+                 first_pass_iters: int | None = 2, linear_solver: str = "direct"):
         for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
@@ -141,6 +141,9 @@ class ImplicitEulerStepper(Stepper):
             substeps = 1
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        if linear_solver not in ("direct", "pcg"):
+            raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct' or 'pcg', got {linear_solver!r}")
+        self.linear_solver = linear_solver
         self.newton_iters, self.tol, self.cg_iters, self.cg_tol = newton_iters, tol, cg_iters, cg_tol
         self.substeps = substeps
         self.contact = contact or ContactSettings()
@@ -213,7 +216,12 @@ class ImplicitEulerStepper(Stepper):
         for it in range(iters):
             K._gradient(1)
             K._hessian()
-            rep.cg += K.pcg(self.cg_iters, self.cg_tol)
+            if self.linear_solver == "direct":
+                ok = K.direct()
+                if not ok:  # a failed factorisation falls back to CG for this iteration
+                    rep.cg += K.pcg(self.cg_iters, self.cg_tol)
+            else:
+                rep.cg += K.pcg(self.cg_iters, self.cg_tol)
             gdx, step_max = K.dir_stats()
             rep.newton += 1
             if not gdx < 0:  # not a descent direction (should not happen with a PSD Hessian)

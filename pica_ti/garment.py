@@ -122,7 +122,7 @@ def _orient_outward(v: np.ndarray, f: np.ndarray, cx: float, cz: float) -> np.nd
     return f[:, ::-1].copy() if (n * radial).sum() < 0 else f
 
 
-def _push_out(v: np.ndarray, body: TriangleMeshQuery, clearance: float, iters: int = 4) -> np.ndarray:
+def _push_out(v: np.ndarray, body: TriangleMeshQuery, clearance: float, iters: int = 12) -> np.ndarray:
     """Move vertices closer than ``clearance`` to the body (or inside it) out along the
     direction from their nearest body point (or the body normal when inside)."""
     v = v.copy()

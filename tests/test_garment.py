@@ -115,3 +115,14 @@ def test_bad_template_parameters(body):
         make_template("skirt", body, {"flare": -1})
     with pytest.raises(SceneError, match="unknown key 'colour'"):
         make_template("skirt", body, {"colour": 1})
+
+
+def test_cut_garment_starting_inside_is_pushed_out(body):
+    # ease -5 mm: the pants are cut 5 mm inside the skin, then pushed out before simulation
+    g = make_template("pants", body, {"ease": -0.005})
+    q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
+    sd, _ = q.signed_distance(g.rest_vertices)
+    assert sd.min() >= MIN_CLEARANCE * 0.99
+    mesh_ops.validate_mesh(g.rest_vertices, g.faces, where="pants inside")
+    with pytest.raises(SceneError, match=r"params.ease: expected a number in \[-0.02, 0.1\]"):
+        make_template("pants", body, {"ease": -0.05})

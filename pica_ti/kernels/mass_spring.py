@@ -124,22 +124,21 @@ class ImplicitEulerStepper(Stepper):
 
     newton_iters: at most this many Newton iterations per contact pass; tol: stop when the
     largest vertex update is below tol metres; cg_iters, cg_tol: inner solve limits (relative
-    residual); substeps: implicit steps per frame (1 is stable at dt = 1/30 s).
+    residual); substeps: implicit steps per frame, or "auto" (see :meth:`auto_substeps`);
+    linear_solver: "direct" (sparse Cholesky, robust for stiff cloth) or "pcg" (matrix-free).
     """
 
     name = "classical"
 
     def __init__(self, newton_iters: int = 4, tol: float = 1e-4, cg_iters: int = 64, cg_tol: float = 1e-3,
-                 substeps: int | str = 1, contact: ContactSettings | None = None, contact_passes: int = 2,
-                 first_pass_iters: int | None = 2, linear_solver: str = "direct"):
+                 substeps: int | str = "auto", contact: ContactSettings | None = None, contact_passes: int = 2,
+                 first_pass_iters: int | None = 2, linear_solver: str = "pcg"):
         for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
         if not (isinstance(tol, (int, float)) and tol > 0) or not (isinstance(cg_tol, (int, float)) and 0 < cg_tol < 1):
             raise PicaError(f"stepper '{self.name}': tol must be > 0 and cg_tol in (0, 1), got {tol!r}, {cg_tol!r}")
-        if substeps == "auto":
-            substeps = 1
-        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
             raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
         if linear_solver not in ("direct", "pcg"):
             raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct' or 'pcg', got {linear_solver!r}")
@@ -160,7 +159,7 @@ class ImplicitEulerStepper(Stepper):
         K, contacts = self.cache.get(model, body_now)
         target_now = model.skinned(body_now.transforms)
         target_next = model.skinned(body_next.transforms)
-        n = self.substeps
+        n = self.auto_substeps(model, target_now, target_next) if self.substeps == "auto" else self.substeps
         h = dt / n
         x, v = state.x.copy(), state.v.copy()
         rep = StepReport(substeps=n)
@@ -176,6 +175,22 @@ class ImplicitEulerStepper(Stepper):
         out = ClothState(x, v)
         out.check(f"stepper '{self.name}': result for '{model.name}'")
         return out
+
+    MAX_AUTO_SUBSTEPS = 16
+
+    @staticmethod
+    def auto_substeps(model: ClothModel, target_now: np.ndarray, target_next: np.ndarray) -> int:
+        """Implicit substeps per frame: Euler is stable at any dt, but a waistband that turns
+        by more than half an edge within one step (a fast spin) can drag the cloth next to it
+        into an inverted, folded local minimum. So the pinned vertices' motion relative to
+        their mean (the rigid translation does not deform anything) is kept under half the
+        shortest rest edge per substep."""
+        if not model.pinned.any():
+            return 1
+        d = target_next[model.pinned] - target_now[model.pinned]
+        rel = np.linalg.norm(d - d.mean(0), axis=1).max()
+        n = int(math.ceil(rel / (0.5 * model.rest_lengths.min())))
+        return max(1, min(n, ImplicitEulerStepper.MAX_AUTO_SUBSTEPS))
 
     def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep):
         """One implicit step. Pass 1 takes the contacts of x_t and no friction; pass 2 (if
@@ -239,6 +254,8 @@ class ImplicitEulerStepper(Stepper):
                     break
                 alpha *= 0.5
             if not accepted:
+                if DEBUG:
+                    print(f"  line search failed at Newton iteration {it}: E={E:.6e} g.dx={gdx:.3e}")
                 K.trial(0.0)  # keep the last iterate: never increase the energy
                 break
             E = E_new

@@ -1,0 +1,213 @@
+"""Splatting benchmark: Taichi kernels vs the torch reference on mesh-aligned Gaussians.
+
+:func:`run_splat_benchmark` renders the default scene's body and skirt (rest pose) covered
+with mesh-aligned Gaussians (Eq. 4-6) from its front camera, for 10k, 50k and 200k Gaussians
+(K per face spread evenly; the mesh is subdivided once for 200k) at 256x256 and 512x512,
+and reports forward and forward+backward times, (pixel, Gaussian) pairs blended per second,
+and the speed-up over :func:`pica_ti.splat_reference.render_reference` (``tile_cull=True``,
+the fastest form of the reference; same result) on the same input in the same run.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+import torch
+
+TARGET_FWDBWD_MS = 100.0   # 256x256, 50k mesh-aligned Gaussians, forward + backward
+TARGET_SPEEDUP = 20.0
+
+
+def _scene_mesh():
+    """Rest-pose vertices (V,3), faces (F,3), face part (F,) (0 body, 1.. garments) of the
+    default scene, and its first camera."""
+    from .scene import load_scene
+
+    scene = load_scene("default")
+    body = scene.build_body()
+    verts = [np.asarray(body.rest_vertices, np.float64).reshape(-1, 3)]
+    faces = [np.asarray(body.faces, np.int64)]
+    part = [np.zeros(len(faces[0]), np.int64)]
+    off = len(verts[0])
+    for i, g in enumerate(scene.build_garments()):
+        verts.append(np.asarray(g.rest_vertices, np.float64).reshape(-1, 3))
+        faces.append(np.asarray(g.faces, np.int64) + off)
+        part.append(np.full(len(g.faces), i + 1))
+        off += len(verts[-1])
+    return np.concatenate(verts), np.concatenate(faces), np.concatenate(part), scene.build_cameras()[0]
+
+
+def _subdivide(v, f, part):
+    """Midpoint subdivision (each face -> 4), keeping the face parts."""
+    import trimesh
+
+    v2, f2 = trimesh.remesh.subdivide(v, f)
+    return v2, f2, np.repeat(part, 4)
+
+
+def _k_per_face(n_faces: int, n: int, seed: int = 0) -> np.ndarray:
+    """K per face summing to n, as even as possible (the extra ones on random faces), <= 13."""
+    from .gaussians import K_MAX
+
+    base, extra = divmod(n, n_faces)
+    if base > K_MAX or (base == K_MAX and extra):
+        raise ValueError(f"{n} Gaussians do not fit {n_faces} faces at <= {K_MAX} per face")
+    k = np.full(n_faces, base, np.int64)
+    k[np.random.default_rng(seed).permutation(n_faces)[:extra]] += 1
+    if (k < 1).any():
+        raise ValueError(f"{n} Gaussians are fewer than the {n_faces} faces")
+    return k
+
+
+def _resized(cam, size):
+    from .cameras import Camera
+
+    K = cam.K.copy()
+    K[0] *= size / cam.width
+    K[1] *= size / cam.height
+    return Camera(K, cam.R, cam.t, size, size)
+
+
+def _load():
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None
+
+
+def _times(fn, reps: int) -> list[tuple[float, float]]:
+    """[(wall ms, process CPU ms over all threads)] of ``reps`` calls."""
+    out = []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        out.append((1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)))
+    return out
+
+
+def _stat(ts: list[tuple[float, float]]) -> dict:
+    wall = [t[0] for t in ts]
+    best = min(ts)
+    return {"min": round(best[0], 3), "median": round(statistics.median(wall), 3), "reps": len(ts),
+            "cpu_ms_of_min": round(best[1], 3)}
+
+
+def _best(ts) -> float:
+    return min(t[0] for t in ts)
+
+
+def run_splat_benchmark(quick: bool) -> dict:
+    """Benchmark the splatting kernels; returns a JSON-serialisable dict.
+
+    quick: 256x256 only, 10k and 50k Gaussians, 3 timed repetitions; otherwise 256x256 and
+    512x512, 10k / 50k / 200k, 7 repetitions. The reference is timed once per case after one
+    warm-up call (it takes seconds; quick mode runs about a minute, full mode several).
+    Times are wall-clock milliseconds after one warm-up call (kernels compiled); "min" is
+    the figure to compare (the machine may be shared), "median" shows the spread, and
+    "cpu_ms_of_min" the process CPU time (all threads) of the fastest call. The load average
+    at the start and end is recorded, since other work on the machine slows every number."""
+    from . import runtime
+    from .gaussians import MeshGaussians, mesh_gaussians
+    from .render import render
+    from .splat_reference import render_reference
+
+    cfg = runtime.ensure()
+    load0 = _load()
+    dt = cfg.torch_dtype
+    sizes = [256] if quick else [256, 512]
+    counts = [10_000, 50_000] if quick else [10_000, 50_000, 200_000]
+    reps = 3 if quick else 7
+    v0, f0, p0, cam0 = _scene_mesh()
+    meshes = {False: (v0, f0, p0)}
+    cases = []
+    for n in counts:
+        fine = n > 13 * len(f0)
+        if fine not in meshes:
+            meshes[fine] = _subdivide(v0, f0, p0)
+        v, f, part = meshes[fine]
+        lay = MeshGaussians.build(_k_per_face(len(f), n))
+        prm = {k: x.to(dt) for k, x in lay.init_params(torch.float64).items()}
+        V = torch.as_tensor(v, dtype=dt)
+        F = torch.as_tensor(f)
+        with torch.no_grad():
+            means, scales, rot = mesh_gaussians(V, F, lay, prm["s2"], prm["s3"])
+        g = torch.Generator().manual_seed(0)
+        colours = torch.rand(n, 3, generator=g, dtype=dt)
+        logits = torch.full((n,), 2.0, dtype=dt)
+        labels = torch.as_tensor((part[lay.face.numpy()] > 0).astype(np.float64), dtype=dt)
+        for size in sizes:
+            cam = _resized(cam0, size)
+            w = {k: torch.rand(s, generator=g, dtype=dt) for k, s in
+                 (("colour", (1, size, size, 3)), ("alpha", (1, size, size)), ("label", (1, size, size)),
+                  ("depth", (1, size, size)))}
+
+            def loss_of(o):
+                return sum((getattr(o, k) * w[k]).sum() for k in w)
+
+            leaves = [x.clone().requires_grad_(True) for x in (means, scales, rot, logits, colours, labels)]
+
+            def fwd(fn=render, **kw):
+                return fn(leaves[0], leaves[1], leaves[3], leaves[4], cam, rotmats=leaves[2], labels=leaves[5], **kw)
+
+            def fwdbwd(fn=render, **kw):
+                for x in leaves:
+                    x.grad = None
+                loss_of(fwd(fn, **kw)).backward()
+
+            Vl = V.clone().requires_grad_(True)
+
+            def mesh_fwdbwd():
+                Vl.grad = None
+                mm, ss, rr = mesh_gaussians(Vl, F, lay, prm["s2"], prm["s3"])
+                loss_of(render(mm, ss, logits, colours, cam, rotmats=rr, labels=labels)).backward()
+
+            out = fwd()
+            fwdbwd()
+            mesh_fwdbwd()                                                   # warm-up: compile
+            t_f = _times(fwd, reps)
+            t_fb = _times(fwdbwd, reps)
+            t_mesh = _times(mesh_fwdbwd, reps)
+            blended = int(out.blended.sum())
+            fwdbwd(render_reference, tile_cull=True)        # warm-up (the first call is much slower)
+            ref_f = _best(_times(lambda: fwd(render_reference, tile_cull=True), 1))
+            ref_fb = _best(_times(lambda: fwdbwd(render_reference, tile_cull=True), 1))
+            case = {
+                "width": size, "height": size, "gaussians": n, "faces": int(len(f)),
+                "visible_pixels": int((out.alpha > 0).sum()),
+                "pairs_blended": blended,
+                "forward_ms": _stat(t_f), "forward_backward_ms": _stat(t_fb),
+                "mesh_forward_backward_ms": _stat(t_mesh),
+                "pairs_blended_per_s": round(blended / (_best(t_f) * 1e-3), 1),
+                "reference_forward_ms": round(ref_f, 1),
+                "reference_forward_backward_ms": round(ref_fb, 1),
+                "speedup_forward": round(ref_f / _best(t_f), 1),
+                "speedup_forward_backward": round(ref_fb / _best(t_fb), 1),
+            }
+            cases.append(case)
+    tgt = next(c for c in cases if c["width"] == 256 and c["gaussians"] == 50_000)
+    return {
+        "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+                    "torch_threads": torch.get_num_threads(), "taichi_arch": cfg.arch,
+                    "load_average_start": load0, "load_average_end": _load()},
+        "precision": cfg.precision,
+        "quick": quick,
+        "reference": "pica_ti.splat_reference.render_reference(tile_cull=True), torch autograd backward",
+        "scene": "default scene body + skirt, rest pose, front camera (3 m, 45 deg)",
+        "cases": cases,
+        "target": {
+            "case": "256x256, 50k mesh-aligned Gaussians, forward+backward",
+            "forward_backward_ms": tgt["forward_backward_ms"]["min"],
+            "limit_ms": TARGET_FWDBWD_MS,
+            "met_time": tgt["forward_backward_ms"]["min"] <= TARGET_FWDBWD_MS,
+            "speedup_forward_backward": tgt["speedup_forward_backward"],
+            "min_speedup": TARGET_SPEEDUP,
+            "met_speedup": tgt["speedup_forward_backward"] >= TARGET_SPEEDUP,
+        },
+    }
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+
+    print(json.dumps(run_splat_benchmark("--full" not in sys.argv), indent=2))

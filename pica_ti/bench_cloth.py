@@ -26,7 +26,8 @@ SETTINGS = {
     "implicit n1 cg30": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
     "implicit n2 cg50": ("classical", dict(newton_iters=2, cg_iters=48)),
     "implicit n3 cg100": ("classical", dict(newton_iters=3, cg_iters=96)),
-    "implicit n10 cg200 (default)": ("classical", dict()),
+    "implicit n8 cg128 (default)": ("classical", dict()),
+    "implicit direct n8": ("classical", dict(linear_solver="direct")),
     "explicit auto": ("explicit", dict()),
 }
 

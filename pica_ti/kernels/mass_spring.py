@@ -130,7 +130,7 @@ class ImplicitEulerStepper(Stepper):
 
     name = "classical"
 
-    def __init__(self, newton_iters: int = 4, tol: float = 1e-4, cg_iters: int = 64, cg_tol: float = 1e-3,
+    def __init__(self, newton_iters: int = 8, tol: float = 1e-4, cg_iters: int = 128, cg_tol: float = 1e-3,
                  substeps: int | str = "auto", contact: ContactSettings | None = None, contact_passes: int = 2,
                  first_pass_iters: int | None = 2, linear_solver: str = "pcg"):
         for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):

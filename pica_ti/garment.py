@@ -122,7 +122,7 @@ def _orient_outward(v: np.ndarray, f: np.ndarray, cx: float, cz: float) -> np.nd
     return f[:, ::-1].copy() if (n * radial).sum() < 0 else f
 
 
-def _push_out(v: np.ndarray, body: TriangleMeshQuery, clearance: float, iters: int = 12) -> np.ndarray:
+def push_out_of_body(v: np.ndarray, body: TriangleMeshQuery, clearance: float, iters: int = 12) -> np.ndarray:
     """Move vertices closer than ``clearance`` to the body (or inside it) out along the
     direction from their nearest body point (or the body normal when inside)."""
     v = v.copy()
@@ -280,7 +280,7 @@ def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body:
     if edge_length:
         v, f = mesh_ops.remesh_isotropic(v, f, edge_length, where=where)
     q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
-    v = _push_out(v, q, MIN_CLEARANCE)
+    v = push_out_of_body(v, q, MIN_CLEARANCE)
     mesh_ops.validate_mesh(v, f, where=where)
     if pins is None or pins == "top":
         pinned = _top_loop(v, f, where)

@@ -64,11 +64,11 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
         if name != "skinned":
             # cloth that starts inside the body or within eps of it is pushed out first (a
             # motion file need not start at the rest pose the garment was fitted to)
-            from .garment import MIN_CLEARANCE, _push_out
+            from .garment import MIN_CLEARANCE, push_out_of_body
             from .geometry import TriangleMeshQuery
 
             q0 = q0 or TriangleMeshQuery(body_x[0], faces)
-            moved = _push_out(x0, q0, MIN_CLEARANCE)
+            moved = push_out_of_body(x0, q0, MIN_CLEARANCE)
             x0 = np.where(m.pinned[:, None], x0, moved)
         states.append(ClothState(x0, np.zeros_like(x0)))
     traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}

@@ -45,7 +45,7 @@ def case():
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     x = v + rng.normal(scale=0.004, size=(n, 3))
     # contact points 0-6 mm "below" x along the normal: every active contact violates eps
-    point = x - normal * rng.uniform(0.0, 0.006, size=(n, 1)) + rng.normal(scale=1e-3, size=(n, 3)) * 0
+    point = x - normal * rng.uniform(0.0, 0.006, size=(n, 1))
     cs = ContactSet(point, normal, rng.random(n) < 0.6, rng.uniform(0.0, 2.0, n), rng.normal(scale=2e-3, size=(n, 3)))
     inputs = StepInputs(v, rng.normal(scale=0.2, size=(n, 3)), 1 / 30, v, cs, kappa=2e4, eps=0.004, eps_u=1e-3,
                         damping=mat.damping, friction=mat.friction)

@@ -28,9 +28,33 @@ class SimulationResult:
     metrics: dict = field(default_factory=dict)
 
 
+def _scene_key(scene: Scene, stepper: str, n: int) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(scene.file).read_bytes() + f"|{stepper}|{n}".encode()).hexdigest()
+
+
+def _save_checkpoint(path: Path, key: str, t: int, states, traj, per_frame, step_times) -> None:
+    """Everything computed up to frame t, atomically (temp file then rename)."""
+    import json
+    import pickle
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump({"key": key, "t": t, "x": [s.x for s in states], "v": [s.v for s in states],
+                     "traj": traj, "per_frame": json.dumps(per_frame), "step_times": step_times}, fh)
+    tmp.replace(path)
+
+
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
-              progress: bool = True) -> SimulationResult:
-    """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state)."""
+              progress: bool = True, checkpoint: str | Path | None = None,
+              checkpoint_every: int = 10) -> SimulationResult:
+    """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state).
+
+    With ``checkpoint`` (a file path), the state is saved every ``checkpoint_every`` frames
+    and on an interrupt, and a matching checkpoint (same scene file, stepper and frame
+    count) is resumed from; it is removed when the run completes."""
     stepper_name = stepper or scene.stepper
     steppers = {}
     n = frames or scene.frames
@@ -75,18 +99,67 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, body_x[0], faces)]
                  for m, s in zip(models, states)}
     step_times = []
-    bar = tqdm(range(1, n), desc=f"{scene.name} [{stepper_name}]", unit="frame", disable=not progress or n < 2)
-    for t in bar:
-        spent = 0.0
-        for i, m in enumerate(models):
-            t0 = time.perf_counter()
-            new = steppers[names[i]].step(m, states[i], frames_b[t - 1], frames_b[t], dt)
-            spent += time.perf_counter() - t0
-            per_frame[m.name].append(frame_metrics(states[i].x, new.x, dt, m.edges, m.rest_lengths,
-                                                   body_x[t], faces))
-            states[i] = new
-            traj[m.name].append(new.x.copy())
-        step_times.append(spent)
+    start = 1
+    ckpt = Path(checkpoint) if checkpoint else None
+    key = _scene_key(scene, stepper_name, n) if ckpt else ""
+    if ckpt is not None and ckpt.is_file():
+        import json
+        import pickle
+
+        with open(ckpt, "rb") as fh:
+            saved = pickle.load(fh)
+        if saved.get("key") == key:
+            states = [ClothState(x, v) for x, v in zip(saved["x"], saved["v"])]
+            traj, per_frame, step_times = saved["traj"], json.loads(saved["per_frame"]), saved["step_times"]
+            start = saved["t"] + 1
+    bar = tqdm(range(start, n), desc=f"{scene.name} [{stepper_name}]", unit="frame",
+               disable=not progress or n < 2, initial=start - 1, total=n - 1)
+    _loop(bar, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times,
+          ckpt, key, checkpoint_every)
+    if ckpt is not None and ckpt.exists():
+        ckpt.unlink()
+    summary = _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_x.shape[1])
+    res = SimulationResult(np.arange(n) / scene.fps, body_x, faces,
+                           {m.name: np.stack(traj[m.name]) for m in models},
+                           {m.name: m.faces for m in models}, summary)
+    return res
+
+
+def _loop(bar, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times,
+          ckpt, key, every):
+    t = None
+    try:
+        for t in bar:
+            frame_start = list(states)
+            _frame(t, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times)
+            if ckpt is not None and t % every == 0:
+                _save_checkpoint(ckpt, key, t, states, traj, per_frame, step_times)
+    except KeyboardInterrupt:
+        if ckpt is not None and t is not None:
+            # an interrupt mid-frame: keep frames 0..t-1, which every garment finished
+            states[:] = frame_start
+            for name in traj:
+                del traj[name][t:]
+                del per_frame[name][t:]
+            del step_times[t - 1:]
+            _save_checkpoint(ckpt, key, t - 1, states, traj, per_frame, step_times)
+        raise
+
+
+def _frame(t, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times):
+    """Advance every garment from frame t-1 to t; time the stepping only."""
+    spent = 0.0
+    for i, m in enumerate(models):
+        t0 = time.perf_counter()
+        new = steppers[names[i]].step(m, states[i], frames_b[t - 1], frames_b[t], dt)
+        spent += time.perf_counter() - t0
+        per_frame[m.name].append(frame_metrics(states[i].x, new.x, dt, m.edges, m.rest_lengths, body_x[t], faces))
+        states[i] = new
+        traj[m.name].append(new.x.copy())
+    step_times.append(spent)
+
+
+def _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_vertices) -> dict:
     # the first step compiles Taichi kernels (or loads them from the cache): reported apart
     timed = step_times[1:] if len(step_times) > 1 else step_times
     summary = {"scene": scene.name, "frames": n, "stepper": stepper_name, "fps": scene.fps,
@@ -102,14 +175,11 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
                  body_proxy_faces=None if m.body_proxy is None else int(len(m.body_proxy)),
                  per_frame=per_frame[m.name])
         summary["garments"][m.name] = s
-    summary["body_vertices"] = int(body_x.shape[1])
+    summary["body_vertices"] = int(body_vertices)
     # per-frame metrics over all garments (worst garment at each frame)
     summary["per_frame"] = [{"frame": t, **worst([per_frame[name][t] for name in per_frame])}
                             for t in range(n)] if models else []
-    res = SimulationResult(np.arange(n) / scene.fps, body_x, faces,
-                           {m.name: np.stack(traj[m.name]) for m in models},
-                           {m.name: m.faces for m in models}, summary)
-    return res
+    return summary
 
 
 PROXY_MARGIN = 0.15  # m: how far cloth may stray from its skinned position towards the body

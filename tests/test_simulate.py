@@ -95,3 +95,34 @@ def test_cli_rejects_bad_arguments(tmp_path):
     assert r.returncode == 2 and "--frames" in r.stderr and not (tmp_path / "x").exists()
     r = run("default", "--out", tmp_path / "x", "--stepper", "warp")
     assert r.returncode == 2 and "unknown stepper 'warp'" in r.stderr
+
+
+def test_checkpoint_resume_gives_the_same_result(tmp_path):
+    """An interrupted run resumes from its checkpoint and ends where an uninterrupted run ends."""
+    from pica_ti.scene import load_scene
+    from pica_ti import simulate
+
+    scene = load_scene(ROOT / "scenes" / "default.yaml")
+    full = simulate.run_scene(scene, "classical", 7, progress=False)
+    ckpt = tmp_path / "ckpt.pkl"
+    calls = {"n": 0}
+    orig = simulate._frame
+
+    def interrupting(t, *a, **k):
+        calls["n"] += 1
+        if t == 5:
+            raise KeyboardInterrupt
+        return orig(t, *a, **k)
+
+    simulate._frame = interrupting
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            simulate.run_scene(scene, "classical", 7, progress=False, checkpoint=ckpt, checkpoint_every=2)
+    finally:
+        simulate._frame = orig
+    assert ckpt.is_file()
+    res = simulate.run_scene(scene, "classical", 7, progress=False, checkpoint=ckpt, checkpoint_every=2)
+    assert not ckpt.exists()  # removed once complete
+    for name in full.garments:
+        assert np.allclose(res.garments[name], full.garments[name], atol=1e-6)
+    assert len(res.metrics["per_frame"]) == 7

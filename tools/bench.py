@@ -8,6 +8,10 @@ the JSON's "machine" block says which.
 """
 import argparse
 import sys
+from pathlib import Path
+
+# run from a checkout without installing too: the package sits one folder up
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def table(rows, cols):

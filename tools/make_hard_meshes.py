@@ -10,6 +10,10 @@ import argparse
 import sys
 from pathlib import Path
 
+# run from a checkout without installing too: the package sits one folder up
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from pathlib import Path
+
 import numpy as np
 
 

@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
+
+# run from a checkout without installing too: the package sits one folder up
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main(argv=None) -> int:
@@ -19,6 +23,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, help="override the scene's frame count")
     ap.add_argument("--per-frame", choices=("none", "obj", "ply"), help="also write one mesh file per frame")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from DIR/.checkpoint.pkl if an interrupted run of the same scene left one")
     args = ap.parse_args(argv)
 
     from pica_ti.cloth import STEPPERS
@@ -32,7 +38,17 @@ def main(argv=None) -> int:
         if args.stepper is not None and args.stepper not in STEPPERS:
             raise PicaError(f"--stepper: unknown stepper {args.stepper!r} (expected one of {', '.join(sorted(STEPPERS))})")
         scene = load_scene(args.scene)
-        res = run_scene(scene, args.stepper, args.frames, progress=not args.quiet)
+        from pathlib import Path
+
+        out = Path(args.out)
+        ckpt = out / ".checkpoint.pkl"
+        if ckpt.exists() and not args.resume:
+            ckpt.unlink()  # a fresh run unless --resume is asked for
+        try:
+            res = run_scene(scene, args.stepper, args.frames, progress=not args.quiet, checkpoint=ckpt)
+        except KeyboardInterrupt:
+            print(f"interrupted: the frames done are kept in {ckpt}; run again with --resume", file=sys.stderr)
+            return 130
         write_result(res, args.out, args.per_frame or scene.output["per_frame"])
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -23,6 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
+# run from a checkout without installing: the package is the folder above tools/
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
 LIGHT = np.array([0.35, 0.8, 0.5]) / np.linalg.norm([0.35, 0.8, 0.5])
 GARMENT_HUES = [(0.20, 0.36, 0.80), (0.78, 0.22, 0.22), (0.22, 0.62, 0.32), (0.85, 0.65, 0.15)]
 OPACITY_LOGIT = 4.0

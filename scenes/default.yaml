@@ -16,7 +16,7 @@ motion:
 simulation:
   fps: 30
   frames: 60
-  stepper: skinned
+  stepper: classical
   substeps: auto
 cameras:
   ring: {count: 8, radius: 3.0, elevation: 1.0, target: [0.0, 0.9, 0.0], width: 256, height: 256, fov: 45}

@@ -7,4 +7,4 @@ garments:
     params: {ease: 0.015, edge_length: 0.03}
     material: {density: 0.3, stretch: 80.0, shear: 15.0, bending: 5.0e-6, damping: 0.005, friction: 0.6}
 motion: {name: walk}
-simulation: {fps: 30, frames: 60, stepper: skinned}
+simulation: {fps: 30, frames: 60, stepper: classical}

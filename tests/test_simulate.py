@@ -41,7 +41,7 @@ def run(*args):
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "out"
-    r = run("default", "--out", out, "--frames", 6, "--per-frame", "obj")
+    r = run("default", "--out", out, "--frames", 6, "--per-frame", "obj", "--stepper", "skinned")
     assert r.returncode == 0, r.stderr
     return out, r
 

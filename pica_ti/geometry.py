@@ -107,14 +107,14 @@ class TriangleMeshQuery:
                     np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-30)
                 np.add.at(vn, f[:, k], fn * np.arccos(np.clip(cosang, -1, 1))[:, None])
             vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-            # edge pseudo-normals: sum of the two adjacent face normals
-            key = {}
-            en = {}
-            for fi, tri in enumerate(f):
-                for k in range(3):
-                    e = (min(tri[k], tri[(k + 1) % 3]), max(tri[k], tri[(k + 1) % 3]))
-                    en[e] = en.get(e, 0) + fn[fi]
-            self._normals = (fn, vn, en)
+            # edge pseudo-normals: sum of the two adjacent face normals, keyed a * V + b (a < b)
+            a = f.reshape(-1)
+            b = f[:, [1, 2, 0]].reshape(-1)
+            keys = np.minimum(a, b) * len(v) + np.maximum(a, b)
+            ukeys, inv = np.unique(keys, return_inverse=True)
+            en = np.zeros((len(ukeys), 3))
+            np.add.at(en, inv, np.repeat(fn, 3, axis=0))
+            self._normals = (fn, vn, (ukeys, en))
         return self._normals
 
     def signed_distance(self, points: np.ndarray):
@@ -130,12 +130,16 @@ class TriangleMeshQuery:
         zero = bary < 1e-9
         nz = zero.sum(1)
         tri = self.f[face]
-        for i in np.nonzero(nz == 2)[0]:
-            normal[i] = vn[tri[i][np.argmax(bary[i])]]
-        for i in np.nonzero(nz == 1)[0]:
-            k = int(np.argmax(zero[i]))
-            a, b = tri[i][(k + 1) % 3], tri[i][(k + 2) % 3]
-            normal[i] = en[(min(a, b), max(a, b))]
+        at_vertex = np.nonzero(nz == 2)[0]
+        normal[at_vertex] = vn[tri[at_vertex, np.argmax(bary[at_vertex], axis=1)]]
+        on_edge = np.nonzero(nz == 1)[0]
+        if len(on_edge):
+            k = np.argmax(zero[on_edge], axis=1)  # the edge opposite the zero coordinate
+            ea = tri[on_edge, (k + 1) % 3]
+            eb = tri[on_edge, (k + 2) % 3]
+            ukeys, en_vec = en
+            idx = np.searchsorted(ukeys, np.minimum(ea, eb) * len(self.v) + np.maximum(ea, eb))
+            normal[on_edge] = en_vec[idx]
         sign = np.sign(np.einsum("ij,ij->i", np.asarray(points, np.float64) - res["point"], normal))
         sign[sign == 0] = 1.0
         return sign * res["distance"], res

@@ -113,14 +113,15 @@ def test_hanging_sheet_sags_to_the_static_solution_and_pins_stay_exact():
     assert np.array_equal(s.x[top], v[top])
 
 
-def swing(stepper, substeps_ref=None):
+def swing():
+    """A horizontal sheet held at two corners, released to swing down."""
     v, f, idx = sheet(6, size=0.3, vertical=False)
     m = model(v, f, [idx[0, 0], idx[-1, 0]], stretch=30.0)
     return m, v
 
 
 def test_implicit_euler_is_first_order():
-    m, v = swing(None)
+    m, v = swing()
     T, frame = 0.2, 0.05
 
     def sim(k):
@@ -134,7 +135,7 @@ def test_implicit_euler_is_first_order():
 
 
 def test_explicit_agrees_with_fine_implicit():
-    m, v = swing(None)
+    m, v = swing()
     T, frame = 0.2, 0.05
     imp = run(make_stepper("classical", substeps=64, tol=1e-10, newton_iters=50, cg_iters=2000, cg_tol=1e-9),
               m, v, 4, frame).x
@@ -142,7 +143,6 @@ def test_explicit_agrees_with_fine_implicit():
     ex = run(ex_st, m, v, 4, frame).x
     assert ex_st.report.substeps > 10  # chosen from the stability bound
     assert np.linalg.norm(ex - imp, axis=1).max() < 3e-3  # metres after a 0.2 s swing of ~0.1 m
-    # the bound is a real bound: twice the chosen step blows up or is far off, the chosen one is not
     assert np.isfinite(ex).all()
 
 

@@ -1,0 +1,210 @@
+"""The double-layer avatar (PICA Sec. 3.2): a body mesh and a clothing mesh, both carrying
+mesh-aligned Gaussians, driven by LBS plus per-layer deformation MLPs, coloured by a
+pose- and view-dependent colour MLP.
+
+Canonical vertices are template + learnable offsets + f_part(p, t) (Eq. 7); the body uses
+Anny's weights, the clothing learnable weights (softmax of logits initialised from the nearest
+body point); the body pose of each frame gets a learnable correction.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .body import BodyModel, linear_blend_skinning, load_anny
+from .errors import PicaError
+from .gaussians import K_MAX, MeshGaussians, gaussians_per_face, mesh_gaussians
+from .nn.colour import ColourMLP
+from .nn.deform import DeformMLP
+from .render import RenderOutput, render
+
+
+@dataclass
+class AvatarConfig:
+    """Sizes and initial values; px_per_gaussian sets how many Gaussians a face gets (its
+    projected area in the training views over this many pixels^2, at most k_max)."""
+
+    feat: int = 16
+    px_per_gaussian: float = 3.0
+    k_max: int = K_MAX
+    opacity_init: float = 4.0
+    deform_width: int = 64
+    deform_embed: int = 16
+    colour_width: int = 64
+    weight_floor: float = 1e-5
+
+
+class Avatar(nn.Module):
+    """Learnable avatar. body: the BodyModel (rest mesh, Anny weights, rig); cloth_rest (Nc,3)
+    m and cloth_faces (Fc,3): the clothing template in the body's rest pose; cloth_weights
+    (Nc,J) initial LBS weights; rotvec (T,J,3) rad and root_translation (T,3) m: the given
+    per-frame body pose; k_body (Fb,), k_cloth (Fc,) Gaussians per face."""
+
+    def __init__(self, body: BodyModel, cloth_rest, cloth_faces, cloth_weights, rotvec, root_translation,
+                 k_body, k_cloth, cfg: AvatarConfig | None = None):
+        super().__init__()
+        cfg = cfg or AvatarConfig()
+        self.cfg = cfg
+        self.body = body
+        self.phenotype: dict = {}  # the Anny phenotype the body was built with (saved, for rebuilding)
+        f32 = torch.float32
+        T, J = np.asarray(rotvec).shape[:2]
+        if J != body.num_bones:
+            raise PicaError(f"rotvec: the pose has {J} bones, the body rig {body.num_bones}")
+        self.frames = T
+        self.register_buffer("body_rest", body.rest_vertices.to(f32).clone())
+        self.register_buffer("body_faces", body.faces.long().clone())
+        self.register_buffer("body_weights", body.weights.to(f32).clone())
+        self.register_buffer("cloth_rest", torch.as_tensor(np.asarray(cloth_rest), dtype=f32).clone())
+        self.register_buffer("cloth_faces", torch.as_tensor(np.asarray(cloth_faces), dtype=torch.int64).clone())
+        self.register_buffer("rotvec0", torch.as_tensor(np.asarray(rotvec), dtype=f32).clone())
+        self.register_buffer("root0", torch.as_tensor(np.asarray(root_translation), dtype=f32).clone())
+        self.layout_b = MeshGaussians.build(np.asarray(k_body, np.int64))
+        self.layout_c = MeshGaussians.build(np.asarray(k_cloth, np.int64))
+        self.register_buffer("k_body", torch.as_tensor(np.asarray(k_body), dtype=torch.int64))
+        self.register_buffer("k_cloth", torch.as_tensor(np.asarray(k_cloth), dtype=torch.int64))
+        Nc = self.cloth_rest.shape[0]
+        w = torch.as_tensor(np.asarray(cloth_weights), dtype=f32).clamp_min(cfg.weight_floor)
+        self.cloth_logits = nn.Parameter((w / w.sum(1, keepdim=True)).log())
+        self.body_offset = nn.Parameter(torch.zeros_like(self.body_rest))
+        self.cloth_offset = nn.Parameter(torch.zeros(Nc, 3))
+        self.pose_delta = nn.Parameter(torch.zeros(T, J, 3))
+        self.root_delta = nn.Parameter(torch.zeros(T, 3))
+        self.deform_body = DeformMLP(T, cfg.deform_embed, cfg.deform_width)
+        self.deform_cloth = DeformMLP(T, cfg.deform_embed, cfg.deform_width)
+        G = self.layout_b.count + self.layout_c.count
+        ib, ic = self.layout_b.init_params(f32), self.layout_c.init_params(f32)
+        # log-parametrised so the in-plane scales stay positive under any step
+        self.log_s2 = nn.Parameter(torch.cat([ib["s2"], ic["s2"]]).log())
+        self.log_s3 = nn.Parameter(torch.cat([ib["s3"], ic["s3"]]).log())
+        self.offset_n = nn.Parameter(torch.zeros(G))
+        self.opacity_logits = nn.Parameter(torch.full((G,), cfg.opacity_init))
+        self.features = nn.Parameter(0.1 * torch.randn(G, cfg.feat))
+        self.colour = ColourMLP(cfg.feat, J * 3, T, width=cfg.colour_width)
+        self.register_buffer("labels", torch.cat([torch.zeros(self.layout_b.count), torch.ones(self.layout_c.count)]))
+
+    @property
+    def num_gaussians(self) -> tuple[int, int]:
+        """(body, clothing) Gaussian counts."""
+        return self.layout_b.count, self.layout_c.count
+
+    # ------------------------------------------------------------------ geometry
+    def canonical(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Canonical body (V,3) and clothing (Nc,3) vertices at frame t, m (Eq. 7's p + dp)."""
+        b = self.body_rest + self.body_offset
+        c = self.cloth_rest + self.cloth_offset
+        return b + self.deform_body(b, t), c + self.deform_cloth(c, t)
+
+    def pose(self, t: int) -> torch.Tensor:
+        """Corrected pose rotvecs (J,3) rad of frame t."""
+        return self.rotvec0[t] + self.pose_delta[t]
+
+    def transforms(self, t: int) -> torch.Tensor:
+        """Bone transforms (J,4,4) of frame t (corrected pose)."""
+        return self.body.transforms(self.pose(t)[None], (self.root0[t] + self.root_delta[t])[None])[0]
+
+    def cloth_weights(self) -> torch.Tensor:
+        """Current clothing LBS weights (Nc,J), rows sum to 1."""
+        return torch.softmax(self.cloth_logits, 1)
+
+    def geometry(self, t: int) -> dict:
+        """Frame t's meshes, m: canonical body_c (V,3), cloth_c (Nc,3) and posed body (V,3),
+        cloth (Nc,3)."""
+        b, c = self.canonical(t)
+        G = self.transforms(t)[None]
+        return {"body_c": b, "cloth_c": c, "body": linear_blend_skinning(b, self.body_weights, G)[0],
+                "cloth": linear_blend_skinning(c, self.cloth_weights(), G)[0]}
+
+    def posed(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Posed body (V,3) and clothing (Nc,3) vertices at frame t, m."""
+        g = self.geometry(t)
+        return g["body"], g["cloth"]
+
+    # ------------------------------------------------------------------ appearance
+    def gaussians(self, t: int, camera_center, posed=None) -> dict:
+        """Gaussians of frame t seen from camera_center (3,) m: means (G,3), scales (G,3),
+        rotmats (G,3,3), opacity_logits (G,), colours (G,3), labels (G,) (1 = clothing)."""
+        body_v, cloth_v = posed if posed is not None else self.posed(t)
+        Gb = self.layout_b.count
+        s2, s3 = self.log_s2.exp(), self.log_s3.exp()
+        mb, sb, Rb = mesh_gaussians(body_v, self.body_faces, self.layout_b, s2[:Gb], s3[:Gb], self.offset_n[:Gb])
+        mc, sc, Rc = mesh_gaussians(cloth_v, self.cloth_faces, self.layout_c, s2[Gb:], s3[Gb:], self.offset_n[Gb:])
+        means, scales, R = torch.cat([mb, mc]), torch.cat([sb, sc]), torch.cat([Rb, Rc])
+        d = means - torch.as_tensor(np.asarray(camera_center), dtype=means.dtype)
+        d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        d_local = torch.einsum("gji,gj->gi", R, d)     # Eq. 9: R_i^T d
+        col = self.colour(self.features, self.pose(t), t, d_local)
+        return {"means": means, "scales": scales, "rotmats": R, "opacity_logits": self.opacity_logits,
+                "colours": col, "labels": self.labels}
+
+    def render(self, t: int, camera, background=None, posed=None) -> RenderOutput:
+        """Splat frame t into one camera (pica_ti.cameras.Camera); see pica_ti.render."""
+        g = self.gaussians(t, camera.center, posed)
+        bg = None if background is None else torch.as_tensor(background, dtype=torch.float32)
+        return render(g["means"], g["scales"], g["opacity_logits"], g["colours"], camera, rotmats=g["rotmats"],
+                      labels=g["labels"], background=bg)
+
+    # ------------------------------------------------------------------ saving
+    def init_args(self) -> dict:
+        """What :func:`avatar_from_checkpoint` needs besides the state dict."""
+        return {"config": asdict(self.cfg), "body_source": self.body.source, "phenotype": self.phenotype, "frames": self.frames,
+                "k_body": self.k_body.numpy(), "k_cloth": self.k_cloth.numpy()}
+
+
+def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, train_views=None,
+                 topology: str | None = None) -> Avatar:
+    """An avatar for a loaded :class:`pica_ti.subject.Subject`: Anny with the subject's body
+    description (``topology`` overrides its mesh resolution), the clothing layer from
+    ``garment_mesh`` (OBJ/PLY in the rest pose) or the garment template named in
+    subject.json, Gaussians per face from the frame-0 pose at the training cameras
+    (``train_views`` indices; default the subject's split)."""
+    from .garment import load_garment_mesh, make_template
+
+    cfg = cfg or AvatarConfig()
+    bd = subject.meta.get("body") or {}
+    where = f"{subject.root / 'subject.json'}: body"
+    body = load_anny(bd.get("phenotype") or {}, topology or bd.get("topology", "notoes_collapse10pc"), where=where)
+    if list(body.bone_names) != list(subject.bone_names):
+        raise PicaError(f"{subject.root / 'poses.npz'}: bone_names do not match the Anny rig "
+                        f"({len(subject.bone_names)} names against {body.num_bones})")
+    if garment_mesh is not None:
+        g = load_garment_mesh(garment_mesh, body, "top")
+    else:
+        gd = subject.meta.get("garment")
+        if not gd or not gd.get("template"):
+            raise PicaError(f"{subject.root / 'subject.json'}: no 'garment' template hint; pass a clothing "
+                            "template mesh (fit.py --garment-mesh FILE)")
+        g = make_template(gd["template"], body, gd.get("params"), name=gd.get("name"),
+                          phenotype=bd.get("phenotype") or {}, where=f"{subject.root / 'subject.json'}: garment")
+    train = train_views if train_views is not None else subject.split()[0]
+    cams = [subject.cameras[i] for i in train]
+    with torch.no_grad():
+        G = body.transforms(torch.as_tensor(subject.rotvec[:1], dtype=torch.float32),
+                            torch.as_tensor(subject.root_translation[:1], dtype=torch.float32))
+        bv = linear_blend_skinning(body.rest_vertices, body.weights, G)[0].numpy()
+        cv = linear_blend_skinning(torch.as_tensor(g.rest_vertices, dtype=torch.float32),
+                                   torch.as_tensor(g.skin_weights), G)[0].numpy()
+    kb = gaussians_per_face(bv, body.faces.numpy(), cams, cfg.px_per_gaussian, cfg.k_max)
+    kc = gaussians_per_face(cv, g.faces, cams, cfg.px_per_gaussian, cfg.k_max)
+    av = Avatar(body, g.rest_vertices, g.faces, g.skin_weights, subject.rotvec, subject.root_translation,
+                kb, kc, cfg)
+    av.phenotype = dict(bd.get("phenotype") or {})
+    return av
+
+
+def avatar_from_checkpoint(path) -> Avatar:
+    """Rebuild an avatar saved by tools/fit.py (DIR/avatar.pt)."""
+    ck = torch.load(path, map_location="cpu", weights_only=False)
+    a = ck["avatar"]
+    topo = a["body_source"].split(":", 1)[1] if ":" in a["body_source"] else "notoes_collapse10pc"
+    body = load_anny(a.get("phenotype") or {}, topo)
+    st = ck["state"]
+    J = body.num_bones
+    av = Avatar(body, st["cloth_rest"].numpy(), st["cloth_faces"].numpy(), np.full((st["cloth_rest"].shape[0], J), 1.0 / J),
+                st["rotvec0"].numpy(), st["root0"].numpy(), a["k_body"], a["k_cloth"], AvatarConfig(**a["config"]))
+    av.load_state_dict(st)
+    av.phenotype = dict(a.get("phenotype") or {})
+    return av

@@ -1,0 +1,259 @@
+"""Fit a double-layer avatar to a subject (PICA Sec. 3.3, Eq. 10-15) and evaluate held-out views.
+
+:func:`fit` trains for a wall-clock budget (or an iteration count) with one random (frame,
+training view) pair per step, checkpointing every ``checkpoint_s`` seconds and on Ctrl-C;
+:func:`evaluate` renders every held-out view and frame and scores PSNR and SSIM against the
+subject's images. Outputs are written by :func:`write_outputs`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .avatar import Avatar, AvatarConfig, build_avatar
+from .errors import PicaError
+from .export import atomic_write_json, write_xdmf_sequence
+from .kernels.collision import collision_penalty
+from .losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity, psnr,
+                     ssim)
+from .subject import Subject, write_png
+
+
+@dataclass
+class FitConfig:
+    """Loss weights (lambda of Eq. 10-15), learning rates and the budget. ``minutes`` of
+    training (wall clock; evaluation not counted) or ``iters`` steps, whichever ends first."""
+
+    minutes: float = 20.0
+    iters: int | None = None
+    seed: int = 0
+    lambda_ssim: float = 0.2
+    lambda_mask: float = 0.1
+    lambda_seg: float = 0.01
+    lambda_opac: float = 1e-3
+    lambda_lap: float = 100.0
+    lambda_normal: float = 1e-3
+    lambda_collision: float = 1e4
+    lambda_dist: float = 10.0
+    lambda_pose: float = 1.0
+    lambda_lpips: float = 0.0
+    lpips_model: str | None = None   # TorchScript LPIPS file (losses.load_perceptual); None: no LPIPS term
+    collision_eps: float = 0.002
+    lr_features: float = 1e-2
+    lr_mlp: float = 2e-3
+    lr_gauss: float = 1e-2     # log-scales
+    lr_normal_offset: float = 1e-4  # m
+    lr_opacity: float = 5e-2
+    lr_offset: float = 2e-4
+    lr_weights: float = 1e-2
+    lr_pose: float = 1e-4
+    lr_final: float = 0.1      # learning rates decay exponentially to this fraction at the end
+    checkpoint_s: float = 60.0
+    avatar: dict = field(default_factory=dict)
+    body_topology: str | None = None   # Anny mesh for the body layer (default: subject.json's)
+    garment_mesh: str | None = None    # clothing template file (default: subject.json's template hint)
+
+
+def _groups(av: Avatar, c: FitConfig) -> list[dict]:
+    mlp = list(av.deform_body.parameters()) + list(av.deform_cloth.parameters()) + list(av.colour.parameters())
+    return [
+        {"params": [av.features], "lr": c.lr_features, "name": "features"},
+        {"params": mlp, "lr": c.lr_mlp, "name": "mlp"},
+        {"params": [av.log_s2, av.log_s3], "lr": c.lr_gauss, "name": "scales"},
+        {"params": [av.offset_n], "lr": c.lr_normal_offset, "name": "normal_offset"},
+        {"params": [av.opacity_logits], "lr": c.lr_opacity, "name": "opacity"},
+        {"params": [av.body_offset, av.cloth_offset], "lr": c.lr_offset, "name": "offset"},
+        {"params": [av.cloth_logits], "lr": c.lr_weights, "name": "weights"},
+        {"params": [av.pose_delta, av.root_delta], "lr": c.lr_pose, "name": "pose"},
+    ]
+
+
+def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpips_net=None) -> dict:
+    """All loss terms (weighted, scalar tensors) for frame t seen from view index v, plus
+    'total'. Keys: mse, ssim, mask, seg, opac, lap, normal, collision, dist, pose, and lpips
+    when ``lpips_net`` (a :func:`pica_ti.losses.load_perceptual` module) is given."""
+    geo = av.geometry(t)
+    cam = subject.cameras[v]
+    out = av.render(t, cam, background=subject.meta.get("background"), posed=(geo["body"], geo["cloth"]))
+    img = out.colour[0]
+    gt = torch.from_numpy(subject.image(v, t))
+    mask = torch.from_numpy(subject.masks[v, t].astype(np.float32) / 255.0)
+    label = torch.from_numpy(subject.labels[v, t].astype(np.float32) / 255.0)
+    L = {
+        "mse": mse(img, gt),
+        "ssim": c.lambda_ssim * (1.0 - ssim(img, gt)),
+        "mask": c.lambda_mask * mse(out.alpha[0], mask),
+        "seg": c.lambda_seg * label_bce(out.label[0], label),
+        "opac": c.lambda_opac * opacity_sparsity(av.opacity_logits),
+        "lap": c.lambda_lap * (laplacian_loss(geo["body_c"], av.body_faces, av.body_rest)
+                               + laplacian_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest)),
+        "normal": c.lambda_normal * (normal_consistency(geo["body"], av.body_faces)
+                                     + normal_consistency(geo["cloth"], av.cloth_faces)),
+        "collision": c.lambda_collision * collision_penalty(geo["cloth"], geo["body"], av.body_faces,
+                                                            eps=c.collision_eps, kappa=1.0, radius=0.05),
+        "dist": c.lambda_dist * distance_loss(geo["body_c"], av.body_rest),
+        "pose": c.lambda_pose * ((av.pose_delta[t] ** 2).mean() + (av.root_delta[t] ** 2).mean()),
+    }
+    if lpips_net is not None:
+        L["lpips"] = c.lambda_lpips * perceptual(lpips_net, img, gt)
+    L["total"] = sum(L.values())
+    return L
+
+
+def _save(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _subject_key(subject: Subject) -> str:
+    return json.dumps({"root": str(Path(subject.root).resolve()), "views": subject.views,
+                       "frames": subject.frames, "holdout": subject.holdout})
+
+
+def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = False, progress: bool = True,
+        log_every: int = 50, on_step=None) -> tuple[Avatar, dict]:
+    """Train an avatar on the subject's training views; returns (avatar, training log dict
+    with iterations, train_seconds, history). Checkpoints to out/checkpoint.pt (atomically,
+    every cfg.checkpoint_s seconds and on KeyboardInterrupt, which is then re-raised).
+    ``on_step(iteration)`` is called after every step."""
+    cfg = cfg or FitConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out / "checkpoint.pt"
+    train, hold = subject.split()
+    if not train:
+        raise PicaError(f"{subject.root}: no training views (all are held out)")
+    lpips_net = load_perceptual(cfg.lpips_model) if cfg.lpips_model and cfg.lambda_lpips > 0 else None
+    torch.manual_seed(cfg.seed)
+    av = build_avatar(subject, AvatarConfig(**cfg.avatar), garment_mesh=cfg.garment_mesh, train_views=train,
+                      topology=cfg.body_topology)
+    opt = torch.optim.Adam(_groups(av, cfg), eps=1e-15)
+    base_lr = [g["lr"] for g in opt.param_groups]  # before a checkpoint's decayed rates are loaded
+    rng = np.random.default_rng(cfg.seed)
+    it, elapsed, history = 0, 0.0, []
+    if ckpt_path.is_file():
+        if not resume:
+            raise PicaError(f"{ckpt_path}: a checkpoint from an earlier run is here; pass --resume to continue "
+                            "it or choose another --out")
+        ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        if ck.get("subject") != _subject_key(subject) or ck["avatar"]["k_body"].shape != av.k_body.shape:
+            raise PicaError(f"{ckpt_path}: was made for another subject or avatar layout; choose another --out")
+        av.load_state_dict(ck["state"])
+        opt.load_state_dict(ck["optimizer"])
+        it, elapsed, history = ck["iteration"], ck["train_seconds"], ck["history"]
+        rng.bit_generator.state = ck["rng"]
+        torch.set_rng_state(ck["torch_rng"])
+    budget = cfg.minutes * 60.0
+    start_it = it
+
+    def save():
+        _save(ckpt_path, {"subject": _subject_key(subject), "avatar": av.init_args(), "state": av.state_dict(),
+                          "optimizer": opt.state_dict(), "iteration": it, "train_seconds": elapsed,
+                          "history": history, "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                          "fit": asdict(cfg)})
+
+    def done():
+        return elapsed >= budget or (cfg.iters is not None and it >= cfg.iters)
+
+    bar = tqdm(total=cfg.iters if cfg.iters is not None else int(budget), initial=it if cfg.iters is not None
+               else int(elapsed), unit="it" if cfg.iters is not None else "s", desc="fit", disable=not progress)
+    last_ckpt = time.perf_counter()
+    run = {}
+    try:
+        while not done():
+            t0 = time.perf_counter()
+            frac = min(1.0, max(elapsed / budget if budget > 0 else 0.0,
+                                it / cfg.iters if cfg.iters else 0.0))
+            for g, lr in zip(opt.param_groups, base_lr):
+                g["lr"] = lr * cfg.lr_final ** frac
+            t = int(rng.integers(subject.frames))
+            v = int(train[rng.integers(len(train))])
+            L = step_losses(av, subject, t, v, cfg, lpips_net)
+            opt.zero_grad(set_to_none=True)
+            L["total"].backward()
+            opt.step()
+            it += 1
+            dt = time.perf_counter() - t0
+            elapsed += dt
+            for k, x in L.items():
+                run[k] = run.get(k, 0.0) + float(x.detach())
+            if it % log_every == 0:
+                rec = {k: x / log_every for k, x in run.items()}
+                rec.update(iteration=it, seconds=round(elapsed, 2),
+                           psnr_train=round(-10 * math.log10(max(rec["mse"], 1e-12)), 3))
+                history.append(rec)
+                run = {}
+                bar.set_postfix(it=it, loss=f"{rec['total']:.4g}", psnr=f"{rec['psnr_train']:.2f}")
+            bar.update(1 if cfg.iters is not None else int(elapsed) - bar.n)
+            if on_step is not None:
+                on_step(it)
+            if time.perf_counter() - last_ckpt > cfg.checkpoint_s:
+                save()
+                last_ckpt = time.perf_counter()
+    except KeyboardInterrupt:
+        save()
+        bar.close()
+        raise
+    bar.close()
+    save()
+    return av, {"iterations": it, "iterations_this_run": it - start_it, "train_seconds": elapsed,
+                "history": history}
+
+
+@torch.no_grad()
+def evaluate(av: Avatar, subject: Subject, views: list[int], frames=None, renders_dir=None,
+             render_frames=()) -> dict:
+    """PSNR (dB) and SSIM of every (view, frame) rendered against the subject's image, full
+    frame; also PSNR over the foreground (pixels where the true mask or the rendered alpha
+    exceeds 0.01). Returns {'per_view': {name: {...means}}, 'psnr', 'ssim', 'psnr_fg'} (means
+    over all pairs). Side-by-side PNGs (render | truth | 4x error) of ``render_frames`` go to
+    ``renders_dir``."""
+    frames = range(subject.frames) if frames is None else frames
+    per_view = {}
+    allp, alls, allf = [], [], []
+    if renders_dir is not None:
+        Path(renders_dir).mkdir(parents=True, exist_ok=True)
+    for v in views:
+        ps, ss, fs = [], [], []
+        for t in frames:
+            outr = av.render(t, subject.cameras[v], background=subject.meta.get("background"))
+            img = outr.colour[0].clamp(0, 1).double()
+            gt = torch.from_numpy(subject.image(v, t)).double()
+            ps.append(psnr(img, gt))
+            ss.append(float(ssim(img, gt)))
+            fg = (torch.from_numpy(subject.masks[v, t] > 2) | (outr.alpha[0] > 0.01))
+            fs.append(psnr(img[fg], gt[fg]) if fg.any() else math.inf)
+            if renders_dir is not None and t in render_frames:
+                err = (4 * (img - gt).abs()).clamp(0, 1)
+                write_png(Path(renders_dir) / f"{subject.views[v]}_{t:04d}.png",
+                          torch.cat([img, gt, err], 1).numpy())
+        per_view[subject.views[v]] = {"psnr": float(np.mean(ps)), "ssim": float(np.mean(ss)),
+                                      "psnr_fg": float(np.mean(fs)), "psnr_per_frame": [round(x, 3) for x in ps]}
+        allp += ps
+        alls += ss
+        allf += fs
+    return {"per_view": per_view, "psnr": float(np.mean(allp)), "ssim": float(np.mean(alls)),
+            "psnr_fg": float(np.mean(allf)), "pairs": len(allp)}
+
+
+def write_outputs(av: Avatar, subject: Subject, out, metrics: dict) -> None:
+    """DIR/avatar.pt, DIR/metrics.json and the fitted meshes DIR/meshes.xdmf (body and
+    clothing per frame), all atomically."""
+    out = Path(out)
+    _save(out / "avatar.pt", {"avatar": av.init_args(), "state": av.state_dict()})
+    with torch.no_grad():
+        geo = [av.posed(t) for t in range(subject.frames)]
+    times = np.arange(subject.frames) / float(subject.meta.get("fps", 30.0))
+    write_xdmf_sequence(out / "meshes.xdmf",
+                        {"body": (np.stack([g[0].numpy() for g in geo]), av.body_faces.numpy()),
+                         "clothing": (np.stack([g[1].numpy() for g in geo]), av.cloth_faces.numpy())}, times)
+    atomic_write_json(out / "metrics.json", metrics)

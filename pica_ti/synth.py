@@ -1,0 +1,133 @@
+"""Synthetic subjects with ground truth: simulate a scene, rasterize it from a ring of
+cameras into the subject folder format (:mod:`pica_ti.subject`), save the true meshes in gt/.
+
+Images come from :mod:`pica_ti.raster` (triangles, solid texture, Lambertian light), never from
+the Gaussian splatter that fitting uses. Frames are written one at a time, atomically, and
+subject.json last, so an interrupted run resumes where it stopped.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .cameras import Camera, ring_cameras
+from .errors import PicaError
+from .export import atomic_write_json, write_xdmf_sequence
+from .raster import ShadedMesh, shade_meshes
+from .subject import FORMAT, VERSION, camera_to_json, frame_name, write_png
+
+BACKGROUND = (0.0, 0.0, 0.0)
+
+
+def holdout_indices(views: int, holdout: int) -> list[int]:
+    """``holdout`` view indices spread evenly around a ring of ``views`` (never view 0)."""
+    if not 0 <= holdout < views:
+        raise PicaError(f"--holdout: expected 0 <= holdout < views ({views}), got {holdout}")
+    if holdout == 0:
+        return []
+    step = views / holdout
+    return sorted({int(round(1 + k * step)) % views for k in range(holdout)})
+
+
+def subject_cameras(scene, views: int, size: tuple[int, int]) -> list[Camera]:
+    """``views`` ring cameras at the scene's ring radius, height, target and field of view
+    (a 3 m ring at 1 m looking at (0, 0.9, 0), 45 deg, when the scene declares no ring)."""
+    ring = (scene.cameras or {}).get("ring") or {"radius": 3.0, "elevation": 1.0, "target": [0.0, 0.9, 0.0],
+                                                 "fov": 45.0}
+    return ring_cameras(views, ring["radius"], ring["elevation"], tuple(ring["target"]), size[0], size[1], ring["fov"])
+
+
+def _key(scene_file: str, views: int, holdout: int, size, frames: int, supersample: int) -> str:
+    h = hashlib.sha256(Path(scene_file).read_bytes())
+    h.update(f"|{views}|{holdout}|{size}|{frames}|{supersample}".encode())
+    return h.hexdigest()[:16]
+
+
+def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], frames: int,
+                 supersample: int = 2, resume: bool = False, progress: bool = True) -> dict:
+    """Simulate ``scene`` for ``frames`` frames and write a subject folder at ``out`` with
+    ``views`` cameras (``holdout`` of them held out) at ``size`` = (W, H) pixels. Returns the
+    subject.json contents. With ``resume``, frames already on disk from the same settings are
+    kept; otherwise an existing subject folder is an error."""
+    from .simulate import run_scene
+
+    out = Path(out)
+    if views < 1 or frames < 1:
+        raise PicaError(f"--views and --frames must be >= 1, got {views} and {frames}")
+    if len(scene.garments) == 0:
+        raise PicaError(f"{scene.file}: a subject needs at least one garment (the clothing layer)")
+    hold = holdout_indices(views, holdout)
+    key = _key(scene.file, views, holdout, tuple(size), frames, supersample)
+    state_file = out / ".make_subject.json"
+    if out.exists() and any(out.iterdir()):
+        prev = json.loads(state_file.read_text()).get("key") if state_file.is_file() else None
+        if not resume:
+            raise PicaError(f"{out}: exists and is not empty; pass --resume to continue an interrupted run "
+                            "or choose another --out")
+        if prev != key:
+            raise PicaError(f"{out}: holds a subject made with other settings; --resume needs the same "
+                            "scene, --views, --holdout, --size and --frames")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(state_file, {"key": key})
+    body = scene.build_body()
+    garments = scene.build_garments()
+    motion = scene.build_motion(frames)
+    cams = subject_cameras(scene, views, size)
+    names = [f"cam{i:02d}" for i in range(views)]
+    gt = out / "gt"
+    gt.mkdir(exist_ok=True)
+    traj_file = gt / "trajectory.npz"
+    if traj_file.is_file():  # a resumed run: the simulation is done already
+        z = np.load(traj_file)
+        body_x = z["body"]
+        cloth_x = {g.name: z[g.name] for g in garments}
+        sim = json.loads(str(z["metrics"]))
+    else:
+        res = run_scene(scene, frames=frames, progress=progress, checkpoint=out / ".sim_checkpoint.pkl")
+        body_x, cloth_x = res.body, res.garments
+        sim = {k: res.metrics.get(k) for k in ("stepper", "ms_per_frame", "stretch_max", "penetration_fraction_max")}
+        meshes = {"body": (body_x, res.body_faces)}
+        for g in garments:
+            meshes[g.name] = (cloth_x[g.name], res.garment_faces[g.name])
+        write_xdmf_sequence(gt / "meshes.xdmf", meshes, res.times)
+        tmp = gt / ".trajectory.tmp.npz"
+        np.savez(tmp, body=body_x, metrics=json.dumps(sim), **cloth_x)
+        tmp.replace(traj_file)
+    np.savez(gt / "canonical.npz", body=body.rest_vertices.numpy(), body_faces=body.faces.numpy(),
+             **{f"{g.name}": g.rest_vertices for g in garments}, **{f"{g.name}_faces": g.faces for g in garments})
+    np.savez(out / ".poses.tmp.npz", rotvec=motion.rotvec[:frames].astype(np.float64),
+             root_translation=motion.root_translation[:frames].astype(np.float64),
+             bone_names=np.array(motion.bone_names))
+    (out / ".poses.tmp.npz").replace(out / "poses.npz")
+    atomic_write_json(out / "cameras.json", {n: camera_to_json(c) for n, c in zip(names, cams)})
+    for kind in ("images", "masks", "labels"):
+        for n in names:
+            (out / kind / n).mkdir(parents=True, exist_ok=True)
+    todo = [t for t in range(frames)
+            if not all((out / k / n / frame_name(t)).is_file() for k in ("images", "masks", "labels") for n in names)]
+    bf = body.faces.numpy()
+    rest_b = body.rest_vertices.numpy()
+    for t in tqdm(todo, desc="rasterize", unit="frame", disable=not progress):
+        ms = [ShadedMesh(body_x[t], bf, rest_b, 0, 0)]
+        for k, g in enumerate(garments):
+            ms.append(ShadedMesh(cloth_x[g.name][t], g.faces, g.rest_vertices, k + 1, 1))
+        for n, cam in zip(names, cams):
+            rgb, mask, label = shade_meshes(ms, cam, supersample, BACKGROUND)
+            # labels stored no larger than the mask so that 8-bit rounding keeps label <= mask
+            label = np.minimum(label, mask)
+            write_png(out / "images" / n / frame_name(t), rgb)
+            write_png(out / "masks" / n / frame_name(t), mask)
+            write_png(out / "labels" / n / frame_name(t), label)
+    g0 = scene.garments[0]
+    meta = {"format": FORMAT, "version": VERSION, "frames": frames, "fps": scene.fps, "views": names,
+            "holdout": [names[i] for i in hold], "background": list(BACKGROUND),
+            "body": {"model": "anny", "topology": scene.body["topology"], "phenotype": scene.body["phenotype"]},
+            "garment": {"name": g0.name, "template": g0.template, "params": g0.params},
+            "source": {"scene": str(scene.file), "renderer": "pica_ti.raster", "supersample": supersample,
+                       "simulation": sim}}
+    atomic_write_json(out / "subject.json", meta)
+    return meta

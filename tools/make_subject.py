@@ -1,0 +1,71 @@
+#!/usr/bin/env python
+"""Make a synthetic multi-view subject with ground truth from a scene.
+
+    python tools/make_subject.py SCENE --views N [--holdout K] --size WxH --frames F --out DIR [--resume]
+
+Simulates SCENE (body and garment), rasterizes it (triangles, solid texture, Lambertian
+light; not the Gaussian splatter) from N ring cameras into DIR in the subject folder format
+(see pica_ti/subject.py and the README), holds K views out for evaluation, and saves the true
+meshes in DIR/gt/. Interrupted runs continue with --resume.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def _size(spec: str):
+    from pica_ti.errors import PicaError
+
+    try:
+        w, h = (int(x) for x in spec.lower().split("x"))
+    except ValueError:
+        raise PicaError(f"--size: expected WxH in pixels such as 256x256, got {spec!r}") from None
+    if not (8 <= w <= 4096 and 8 <= h <= 4096):
+        raise PicaError(f"--size: width and height must be in 8..4096 pixels, got {spec!r}")
+    return w, h
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("scene", help="scene YAML file, or a name under scenes/ such as 'default'")
+    ap.add_argument("--views", type=int, default=12, help="number of ring cameras (default 12)")
+    ap.add_argument("--holdout", type=int, default=4, help="views held out for evaluation (default 4)")
+    ap.add_argument("--size", default="256x256", help="image size WxH in pixels (default 256x256)")
+    ap.add_argument("--frames", type=int, default=30, help="frames to simulate and render (default 30)")
+    ap.add_argument("--supersample", type=int, default=2, help="samples per pixel side for anti-aliasing")
+    ap.add_argument("--out", required=True, help="subject folder to write")
+    ap.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from pica_ti.errors import PicaError
+    from pica_ti.scene import load_scene
+    from pica_ti.synth import make_subject
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        if not 1 <= args.supersample <= 8:
+            raise PicaError(f"--supersample: expected 1..8, got {args.supersample}")
+        scene = load_scene(args.scene)
+        meta = make_subject(scene, args.out, args.views, args.holdout, _size(args.size), args.frames,
+                            args.supersample, resume=args.resume, progress=not args.quiet)
+    except KeyboardInterrupt:
+        print(f"interrupted: frames written so far are kept in {args.out}; run again with --resume", file=sys.stderr)
+        return 130
+    except PicaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"subject {args.out}: {len(meta['views'])} views ({len(meta['holdout'])} held out: "
+          f"{', '.join(meta['holdout'])}), {meta['frames']} frames at {args.size}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

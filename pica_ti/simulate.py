@@ -49,14 +49,15 @@ def _save_checkpoint(path: Path, key: str, t: int, states, traj, per_frame, step
 
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
               progress: bool = True, checkpoint: str | Path | None = None,
-              checkpoint_every: int = 10) -> SimulationResult:
-    """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state).
+              checkpoint_every: int = 10, stepper_obj=None) -> SimulationResult:
+    """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state). ``stepper_obj``
+    (a configured Stepper) overrides the stepper names of every garment.
 
     With ``checkpoint`` (a file path), the state is saved every ``checkpoint_every`` frames
     and on an interrupt, and a matching checkpoint (same scene file, stepper and frame
     count) is resumed from; it is removed when the run completes."""
-    stepper_name = stepper or scene.stepper
-    steppers = {}
+    stepper_name = stepper_obj.name if stepper_obj is not None else (stepper or scene.stepper)
+    steppers = {} if stepper_obj is None else {stepper_name: stepper_obj}
     n = frames or scene.frames
     if n < 1:
         raise PicaError(f"frames must be >= 1, got {n}")
@@ -75,7 +76,7 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
     models = [ClothModel.from_garment(g) for g in garments]
     # a garment may name its own stepper (a tight shirt that LBS serves needs no simulation)
-    names = [spec.stepper or stepper_name for spec in scene.garments]
+    names = [stepper_name if stepper_obj is not None else (spec.stepper or stepper_name) for spec in scene.garments]
     for m, name in zip(models, names):
         if name not in steppers:
             steppers[name] = make_stepper(name, substeps=scene.substeps)

@@ -499,6 +499,17 @@ class ClothKernels:
                           self.hg, self.hc, self.D, self.Pinv, self.x, self.xt, self.cp, self.cn, self.cw,
                           self.cact, self.clam)
 
+    def jacobi_step(self, x=None) -> np.ndarray:
+        """One block-Jacobi preconditioned gradient step ``-P^-1 dE/dx`` (N,3) m at x (the
+        classical solver's preconditioner: 3x3 diagonal Hessian blocks); pinned rows are zero."""
+        if x is not None:
+            self.set_x(x)
+        self._gradient(1)
+        self._hessian()
+        g = self.grad.to_numpy().astype(np.float64)
+        P = self.Pinv.to_numpy().astype(np.float64)
+        return -np.einsum("nij,nj->ni", P, g)
+
     def _matvec(self, p, y) -> float:
         self.k["matvec"](self.NS, self.H, self.N, self.spr, self.Hs, self.hin, self.hg, self.hc, self.pinned,
                          self.vptr, self.vslot, self.slot_v, self.D, p, y)

@@ -151,6 +151,22 @@ class ImplicitEulerStepper(Stepper):
         self.first_pass_iters = newton_iters if first_pass_iters is None else min(first_pass_iters, newton_iters)
         self.cache = _Cache()
         self.report = StepReport()
+        self.last_inputs: StepInputs | None = None
+
+    def kernels_for(self, model: ClothModel, body: BodyFrame) -> ClothKernels:
+        """The garment's energy kernels (built on first use), e.g. to evaluate energy gaps."""
+        return self.cache.get(model, body)[0]
+
+    def refine(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame, dt: float,
+               pin: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        """One implicit step (no substeps) started from ``guess`` (N,3) instead of the
+        inertial guess; pin (N,3) the pinned targets at the end of the step."""
+        K, contacts = self.cache.get(model, body_now)
+        rep = StepReport()
+        x = self._solve(K, contacts, model, state.x, state.v, dt, body_now.vertices, body_next.vertices, pin, rep,
+                        guess)
+        self.report = rep
+        return x
 
     def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
              dt: float) -> ClothState:
@@ -192,7 +208,8 @@ class ImplicitEulerStepper(Stepper):
         n = int(math.ceil(rel / (0.5 * model.rest_lengths.min())))
         return max(1, min(n, ImplicitEulerStepper.MAX_AUTO_SUBSTEPS))
 
-    def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep):
+    def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep,
+               guess: np.ndarray | None = None):
         """One implicit step. Pass 1 takes the contacts of x_t and no friction; pass 2 (if
         there is friction or the solution reached new contacts) re-takes the contacts at the
         pass-1 solution and lags the friction's normal force from there. Lagging it from x_t
@@ -200,7 +217,7 @@ class ImplicitEulerStepper(Stepper):
         during the frame (hundreds of newtons on a gram of cloth) and glue the cloth to it."""
         s = self.contact
         free = ~model.pinned
-        x = x_t + dt * v_t
+        x = x_t + dt * v_t if guess is None else guess.copy()  # a guess: e.g. the neural stepper's
         x[model.pinned] = pin[model.pinned]
         cset = contacts.contacts(x_t, body0, body1, s, free)
         mu = model.material.friction
@@ -211,6 +228,7 @@ class ImplicitEulerStepper(Stepper):
             inputs = StepInputs(x_t, v_t, dt, pin, cset, s.kappa, s.eps, s.eps_u, model.material.damping,
                                 mu if lagged else 0.0)
             K.set_inputs(inputs)
+            self.last_inputs = inputs  # the energy the final pass minimised (for energy gaps)
             last = p + 1 == self.contact_passes
             x = self._newton(K, x, rep, self.newton_iters if last else self.first_pass_iters)
             rep.passes = p + 1

@@ -194,6 +194,7 @@ STEPPERS = {
     "skinned": SkinnedStepper,
     "classical": "pica_ti.kernels.mass_spring:ImplicitEulerStepper",
     "explicit": "pica_ti.kernels.mass_spring:SymplecticEulerStepper",
+    "neural": "pica_ti.nn.stepper:NeuralStepper",
 }
 
 

@@ -1,0 +1,101 @@
+"""Encode-process-decode graph network (MeshGraphNets / HOOD style) sized for a CPU.
+
+Encoders lift node, per-level edge and body-edge features to ``latent`` channels. Each of
+``steps`` processor blocks (no weights shared across blocks) updates every level's edges,
+``e <- e + MLP([e, h_sender, h_receiver])``, then the body edges, ``b <- b + MLP([b, h])``
+(one edge per cloth vertex, masked where no body point is within reach), then the nodes,
+``h <- h + MLP([h, sum_l sum_in e_l, b])``, with a separate sum per level. The decoder gives
+a per-vertex acceleration in units of VEL_SCALE metres per frame^2.
+
+The first layer of an edge MLP is split as ``W_e e + (W_s h)[s] + (W_r h)[r]``: the node
+projections are computed once per node instead of once per edge, which cuts that layer's
+cost about threefold on a triangle mesh (6 directed edges per vertex).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(n_in: int, width: int, n_out: int, norm: bool = True) -> nn.Sequential:
+    """Linear -> ReLU -> Linear (-> LayerNorm)."""
+    layers = [nn.Linear(n_in, width), nn.ReLU(), nn.Linear(width, n_out)]
+    if norm:
+        layers.append(nn.LayerNorm(n_out))
+    return nn.Sequential(*layers)
+
+
+class EdgeUpdate(nn.Module):
+    """e' = e + MLP([e, h_s, h_r]) with the first layer factored per node."""
+
+    def __init__(self, latent: int):
+        super().__init__()
+        self.we = nn.Linear(latent, latent)
+        self.ws = nn.Linear(latent, latent, bias=False)
+        self.wr = nn.Linear(latent, latent, bias=False)
+        self.out = nn.Sequential(nn.ReLU(), nn.Linear(latent, latent), nn.LayerNorm(latent))
+
+    def forward(self, e, h, s, r):
+        return e + self.out(self.we(e) + self.ws(h)[s] + self.wr(h)[r])
+
+
+class Block(nn.Module):
+    """One message-passing step over all levels and the body edges."""
+
+    def __init__(self, latent: int, levels: int):
+        super().__init__()
+        self.edges = nn.ModuleList(EdgeUpdate(latent) for _ in range(levels))
+        self.body = mlp(2 * latent, latent, latent)
+        self.node = mlp((levels + 2) * latent, latent, latent)
+
+    def forward(self, h, es, senders, receivers, b, mask):
+        n = len(h)
+        aggs = []
+        new_es = []
+        for upd, e, s, r in zip(self.edges, es, senders, receivers):
+            if len(e):
+                e = upd(e, h, s, r)
+                agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
+            else:
+                agg = h.new_zeros(n, h.shape[1])
+            new_es.append(e)
+            aggs.append(agg)
+        b = b + self.body(torch.cat([b, h], 1)) * mask
+        h = h + self.node(torch.cat([h, *aggs, b], 1))
+        return h, new_es, b
+
+
+class ClothGNN(nn.Module):
+    """The network. forward(node (N,Fn), edges [ (E_l,Fe) per level ], senders, receivers
+    [(E_l,) long per level], body (N,Fb), mask (N,1)) -> acceleration (N,3) in VEL_SCALE units.
+
+    A graph with fewer levels than ``levels`` passes empty edge sets for the missing ones."""
+
+    def __init__(self, node_in: int, edge_in: int, body_in: int, latent: int = 64, steps: int = 8,
+                 levels: int = 3):
+        super().__init__()
+        self.config = dict(node_in=node_in, edge_in=edge_in, body_in=body_in, latent=latent, steps=steps,
+                           levels=levels)
+        self.levels = levels
+        self.enc_node = mlp(node_in, latent, latent)
+        self.enc_edge = nn.ModuleList(mlp(edge_in, latent, latent) for _ in range(levels))
+        self.enc_body = mlp(body_in, latent, latent)
+        self.blocks = nn.ModuleList(Block(latent, levels) for _ in range(steps))
+        self.dec = mlp(latent, latent, 3, norm=False)
+
+    def forward(self, node, edges, senders, receivers, body, mask):
+        if len(edges) > self.levels:
+            raise ValueError(f"graph has {len(edges)} levels, the network {self.levels}")
+        edges = list(edges) + [node.new_zeros(0, edges[0].shape[1])] * (self.levels - len(edges))
+        empty = torch.zeros(0, dtype=torch.long)
+        senders = list(senders) + [empty] * (self.levels - len(senders))
+        receivers = list(receivers) + [empty] * (self.levels - len(receivers))
+        h = self.enc_node(node)
+        es = [enc(e) if len(e) else e.new_zeros(0, h.shape[1]) for enc, e in zip(self.enc_edge, edges)]
+        b = self.enc_body(body) * mask
+        for blk in self.blocks:
+            h, es, b = blk(h, es, senders, receivers, b, mask)
+        return self.dec(h)
+
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())

@@ -1,0 +1,287 @@
+"""The neural cloth stepper: a trained :class:`~pica_ti.nn.gnn.ClothGNN` behind the same
+``step(model, state, body_now, body_next, dt)`` interface as the classical solver.
+
+One step (HOOD's Eq. 17 in per-frame units, dt the network's step):
+``x_{t+1} = x_t + v_t dt + j + a``, ``a`` the network's per-vertex acceleration (m/frame^2)
+and ``j`` one block-Jacobi step of the energy at ``x_t + v_t dt`` (see features.py);
+pinned vertices are set to their skinned targets; ``v_{t+1} = (x_{t+1} - x_t) / dt``.
+
+Body edges come from the same tracked contacts the classical solver uses (nearest point on
+the body at t carried with the surface to t+1, within BODY_RADIUS). With
+``project_collisions`` (default) a vertex that ends a step closer than ``eps/2`` to the body
+along its contact normal is moved out to ``eps/2`` (a position-level projection, the cheap
+classical safeguard HOOD does without), and edges stretched beyond ``strain_limit`` times
+their rest length are shortened by a few passes of strain limiting (Provot 1995). Both are
+on by default because the network alone drifts in long rollouts (stretch 2.57 after 60
+frames of the default scene); compare.py reports the raw network too.
+
+:func:`step_problem` builds the features and the energy inputs of one step; the stepper and
+the trainer share it, so the network is trained on exactly what it sees at run time.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..cloth import BodyFrame, ClothModel, ClothState, Stepper
+from ..energy import StepInputs, material_params
+from ..errors import PicaError
+from .. import mesh_ops
+from . import features as F
+from .gnn import ClothGNN
+from .graph import build_graph
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+DEFAULT_CHECKPOINT = WEIGHTS_DIR / "gnn_default.pt"
+
+
+@dataclass
+class StepProblem:
+    """Network inputs and energy inputs of one step of one garment (see :func:`step_problem`)."""
+
+    node: torch.Tensor
+    edges: list
+    senders: list
+    receivers: list
+    body: torch.Tensor
+    mask: torch.Tensor
+    x_pred: np.ndarray  # (N,3) inertial guess plus one block-Jacobi step, pins at their targets, m
+    inputs: StepInputs  # energy inputs (contacts tracked from x_t; friction lam not yet set)
+    p0: np.ndarray  # (N,3) body point of each contact at the start of the step
+
+
+class GarmentCache:
+    """What the neural stepper keeps per garment: graph, rest edges, Taichi energy kernels
+    (for the force feature and training loss) and the body collider of its proxy faces."""
+
+    def __init__(self, model: ClothModel, body: BodyFrame, levels: int):
+        from ..kernels.energy import ClothKernels
+        from ..kernels.mass_spring import _BodyContacts
+
+        self.graph = build_graph(model.faces, model.num_vertices, max_levels=levels, name=f"garment '{model.name}'")
+        self.static = F.StaticEdges.of(self.graph, model.rest)
+        self.kernels = ClothKernels(model)
+        self.contacts = _BodyContacts(model, body.faces, len(body.vertices))
+        self.params = material_params(model)
+        self.params_norm = F.normalise_params(self.params)
+        self.masses = model.masses()
+        self.first = True
+
+
+def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
+                 b1: np.ndarray, skin0: np.ndarray, pin: np.ndarray, dt: float, contact) -> StepProblem:
+    """Features and energy inputs of one step from x_t, v_t (N,3) (m, m/s), body vertices
+    b0 -> b1 (V,3), skinned cloth positions at the start (skin0) and end (pin) of the step
+    (N,3; the pinned rows of ``pin`` are the pin targets), dt s, ContactSettings."""
+    free = ~model.pinned
+    cset = cache.contacts.contacts(x_t, b0, b1, contact, free)
+    cset.lam[:] = 0.0
+    p0 = cset.point - cset.motion
+    x_pred = x_t + dt * v_t
+    x_pred[model.pinned] = pin[model.pinned]
+    inputs = StepInputs(x_t, v_t, dt, pin, cset, contact.kappa, contact.eps, contact.eps_u,
+                        model.material.damping, 0.0)
+    K = cache.kernels
+    K.set_inputs(inputs)
+    jac = K.jacobi_step(x_pred)
+    x_pred = x_pred + jac  # the base the network's acceleration is added to
+    lbs = pin - skin0 - dt * v_t
+    normals = mesh_ops.vertex_normals(x_t, model.faces)
+    node = F.node_features(v_t * dt, normals, model.pinned, cache.params_norm, jac, lbs)
+    edges = F.edge_features(cache.static, x_t, x_pred)
+    body = F.body_features(x_t, x_pred, cset, p0)
+    return StepProblem(torch.from_numpy(node), [torch.from_numpy(e) for e in edges], cache.static.senders,
+                       cache.static.receivers, torch.from_numpy(body),
+                       torch.from_numpy(cset.active.astype(np.float32)[:, None]), x_pred, inputs, p0)
+
+
+def friction_inputs(model: ClothModel, inputs: StepInputs, x_solved: np.ndarray, kappa: float | None = None) -> StepInputs:
+    """The energy inputs with friction on, its normal force lagged from ``x_solved`` (N,3)
+    (as the classical solver's second pass does) and optionally another penalty kappa."""
+    c = inputs.contacts
+    kap = inputs.kappa if kappa is None else kappa
+    gap = np.einsum("ij,ij->i", x_solved - c.point, c.normal)
+    lam = np.where(c.active, 3.0 * kap * np.maximum(inputs.eps - gap, 0.0) ** 2, 0.0)
+    return replace(inputs, contacts=replace(c, lam=lam), kappa=kap, friction=model.material.friction)
+
+
+def load_checkpoint(path: str | Path | None = None) -> tuple[ClothGNN, dict]:
+    """The network and metadata of a checkpoint (default: the committed one). PicaError if the
+    file is missing or its architecture or feature layout does not match this code."""
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        raise PicaError(f"neural stepper: checkpoint {str(path)!r} does not exist "
+                        f"(train one with tools/train_gnn.py)")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # a truncated or foreign file
+        raise PicaError(f"neural stepper: cannot read checkpoint {str(path)!r}: {exc}") from None
+    if not isinstance(ck, dict) or "config" not in ck or "state_dict" not in ck or "layout" not in ck:
+        raise PicaError(f"neural stepper: {str(path)!r} is not a pica_ti GNN checkpoint "
+                        f"(expected keys config, layout, state_dict)")
+    layout = ck["layout"]
+    for key in ("node", "edge", "body"):
+        if list(layout.get(key, [])) != list(F.FEATURE_LAYOUT[key]):
+            raise PicaError(f"neural stepper: checkpoint {str(path)!r} has {key} features "
+                            f"{layout.get(key)} but this code builds {F.FEATURE_LAYOUT[key]}")
+    for key in ("vel_scale", "body_radius", "param_ranges"):
+        if layout.get(key) != F.FEATURE_LAYOUT[key]:
+            raise PicaError(f"neural stepper: checkpoint {str(path)!r} was trained with {key} = "
+                            f"{layout.get(key)!r}, this code uses {F.FEATURE_LAYOUT[key]!r}")
+    cfg = dict(ck["config"])
+    try:
+        net = ClothGNN(**cfg)
+        net.load_state_dict(ck["state_dict"])
+    except (TypeError, RuntimeError) as exc:
+        raise PicaError(f"neural stepper: checkpoint {str(path)!r} does not match the network "
+                        f"architecture (config {cfg}): {str(exc).splitlines()[0]}") from None
+    net.eval()
+    return net, ck
+
+
+class NeuralStepper(Stepper):
+    """The trained GNN as a stepper.
+
+    checkpoint: path (default: the committed ``weights/gnn_default.pt``); substeps: "auto"
+    (frames longer than the network's dt are split into steps of that dt) or an integer;
+    project_collisions, strain_limit (edge length over rest length, None: off): the
+    position-level safeguards of the module docstring; threads: torch threads (None: unchanged);
+    refine: 0 (pure network) or k > 0: the network's answer is the starting guess of k Newton
+    iterations of the classical solver (one contact pass, CG capped at ``refine_cg``: the
+    work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both."""
+
+    name = "neural"
+
+    def __init__(self, checkpoint: str | Path | None = None, substeps: int | str = "auto",
+                 project_collisions: bool = True, threads: int | None = None, refine: int = 0,
+                 refine_cg: int = 30, strain_limit: float | None = 1.25):
+        from ..kernels.mass_spring import ContactSettings, ImplicitEulerStepper
+
+        self.net, meta = load_checkpoint(checkpoint)
+        self.dt_train = float(meta.get("dt", 1.0 / 30.0))
+        self.contact = ContactSettings(**meta.get("contact", {}))
+        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
+            raise PicaError(f"stepper 'neural': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        self.substeps = substeps
+        self.project = project_collisions
+        if strain_limit is not None and not (isinstance(strain_limit, (int, float)) and strain_limit > 1.0):
+            raise PicaError(f"stepper 'neural': strain_limit must be a number > 1 or None, got {strain_limit!r}")
+        self.strain_limit = strain_limit
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self._cache: dict[int, GarmentCache] = {}
+        self._warned: set = set()
+        if isinstance(refine, bool) or not isinstance(refine, int) or refine < 0:
+            raise PicaError(f"stepper 'neural': refine must be an integer >= 0, got {refine!r}")
+        self.refiner = None
+        if refine:
+            self.refiner = ImplicitEulerStepper(newton_iters=refine, cg_iters=refine_cg, contact_passes=1,
+                                                substeps=1, contact=self.contact)
+
+    def cache_for(self, model: ClothModel, body: BodyFrame) -> GarmentCache:
+        """The per-garment cache (built on first use; warns once on untrained parameters)."""
+        key = id(model)
+        if key not in self._cache:
+            self._cache[key] = GarmentCache(model, body, self.net.levels)
+            notes = F.out_of_range(self._cache[key].params)
+            if notes:
+                warnings.warn(f"stepper 'neural', garment '{model.name}': " + "; ".join(notes)
+                              + " (the network extrapolates there)", stacklevel=3)
+        return self._cache[key]
+
+    def _substeps(self, dt: float) -> int:
+        n = max(1, round(dt / self.dt_train)) if self.substeps == "auto" else self.substeps
+        h = dt / n
+        if abs(h - self.dt_train) > 0.01 * self.dt_train and ("dt", h) not in self._warned:
+            self._warned.add(("dt", h))
+            warnings.warn(f"stepper 'neural': steps of {h:.5f} s, but the network was trained at "
+                          f"{self.dt_train:.5f} s; expect larger errors", stacklevel=3)
+        return n
+
+    def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
+             dt: float) -> ClothState:
+        from ..kernels.mass_spring import _check_dt
+
+        dt = _check_dt(self.name, dt)
+        state.check(f"stepper '{self.name}': input state of '{model.name}'")
+        cache = self.cache_for(model, body_now)
+        n = self._substeps(dt)
+        h = dt / n
+        target_now = model.skinned(body_now.transforms)
+        target_next = model.skinned(body_next.transforms)
+        x, v = state.x.copy(), state.v.copy()
+        for k in range(n):
+            a0, a1 = k / n, (k + 1) / n
+            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
+            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
+            skin0 = (1 - a0) * target_now + a0 * target_next
+            pin = (1 - a1) * target_now + a1 * target_next
+            x_new = self.predict(model, cache, x, v, b0, b1, skin0, pin, h)
+            if self.refiner is not None:
+                x_new = self.refiner.refine(model, ClothState(x, v), BodyFrame(b0, body_now.faces, body_now.transforms),
+                                            BodyFrame(b1, body_next.faces, body_next.transforms), h, pin, x_new)
+            v = (x_new - x) / h
+            x = x_new
+        out = ClothState(x, v)
+        out.check(f"stepper '{self.name}': result for '{model.name}'")
+        return out
+
+    def predict(self, model, cache, x, v, b0, b1, skin0, pin, h) -> np.ndarray:
+        """Positions (N,3) after one network step of h seconds."""
+        prob = step_problem(model, cache, x, v, b0, b1, skin0, pin, h, self.contact)
+        if cache.first:
+            cache.first = False
+            if not prob.inputs.contacts.active.any():
+                raise PicaError(f"stepper 'neural': garment '{model.name}' has no vertex within "
+                                f"{F.BODY_RADIUS} m of the body at its first step, so the network has no "
+                                f"body edges; it was trained on worn garments (use the classical stepper)")
+        with torch.no_grad():
+            a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask)
+        x_new = prob.x_pred + F.VEL_SCALE * a.double().numpy()
+        x_new[model.pinned] = pin[model.pinned]
+        if self.strain_limit:
+            x_new = limit_strain(x_new, model.edges, model.rest_lengths, ~model.pinned, self.strain_limit)
+        if self.project:
+            x_new = project_out(x_new, prob.inputs, 0.5 * self.contact.eps)
+        return x_new
+
+
+def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, free: np.ndarray, limit: float,
+                 iterations: int = 10) -> np.ndarray:
+    """Shorten edges (E,2) longer than ``limit`` x rest length (Provot-style strain limiting):
+    per pass, every over-long edge moves its free endpoints (N,) bool towards each other by
+    its excess, split between them, and each vertex takes the mean of its corrections."""
+    x = x.copy()
+    i, j = edges[:, 0], edges[:, 1]
+    wi, wj = free[i].astype(np.float64), free[j].astype(np.float64)
+    ws = wi + wj
+    n = len(x)
+    for _ in range(iterations):
+        d = x[j] - x[i]
+        length = np.linalg.norm(d, axis=1)
+        over = (length > limit * rest_lengths) & (ws > 0)
+        if not over.any():
+            break
+        o = np.nonzero(over)[0]
+        corr = ((length[o] - limit * rest_lengths[o]) / length[o])[:, None] * d[o]
+        delta = np.zeros((n, 3))
+        count = np.zeros(n)
+        for k in range(3):
+            delta[:, k] += np.bincount(i[o], (wi[o] / ws[o]) * corr[:, k], n)
+            delta[:, k] -= np.bincount(j[o], (wj[o] / ws[o]) * corr[:, k], n)
+        count += np.bincount(i[o], wi[o], n) + np.bincount(j[o], wj[o], n)
+        x += delta / np.maximum(count, 1.0)[:, None]
+    return x
+
+
+def project_out(x: np.ndarray, inputs: StepInputs, margin: float) -> np.ndarray:
+    """Move vertices (N,3) closer than ``margin`` m to their contact plane out to it."""
+    c = inputs.contacts
+    gap = np.einsum("ij,ij->i", x - c.point, c.normal)
+    push = np.where(c.active, np.maximum(margin - gap, 0.0), 0.0)
+    return x + push[:, None] * c.normal

@@ -1,0 +1,404 @@
+"""Self-supervised training of the neural stepper on the one cloth energy.
+
+No simulated targets are used as labels: the loss of a step is the incremental potential
+(:mod:`pica_ti.energy`, the same terms and material mapping the classical solver minimises)
+at the network's prediction, through :class:`~pica_ti.kernels.energy.IncrementalPotential`.
+
+Start states come from a *pool* of classical-solver rollouts over the procedural motions,
+the four garment templates, several mesh resolutions and physical parameters sampled
+log-uniformly over :data:`pica_ti.nn.features.PARAM_RANGES` (so training sees states a worn
+garment actually reaches). HOOD's curriculum: from a pool state the network rolls out on its
+own for r steps, r growing from 1 to ``max_rollout``; every step has its own loss and Adam
+step and the state is detached between steps (no backpropagation through time); the
+collision penalty's weight is ramped from ``collision_w0`` to 1 late in training.
+
+Held-out motions (``val_motions``, default material) are never used for training; their
+one-step error against the classical step is logged as the validation curve.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import pickle
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..cloth import BodyFrame, ClothModel
+from ..errors import PicaError
+from ..garment import Material
+from . import features as F
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@dataclass
+class TrainConfig:
+    """Training settings (saved with the checkpoint). Times in seconds, lengths in metres."""
+
+    seed: int = 0
+    iterations: int = 5000
+    minutes: float | None = None  # stop early when this wall-clock budget is spent
+    lr: float = 5e-4
+    lr_final: float = 3e-5
+    clip: float = 1.0
+    latent: int = 32
+    steps: int = 8
+    levels: int = 3
+    max_rollout: int = 4
+    collision_w0: float = 0.01
+    collision_ramp: tuple = (0.3, 0.7)  # fractions of the run over which the weight rises to 1
+    sequences: int = 20
+    frames: int = 40
+    templates: tuple = ("skirt", "skirt", "dress", "tshirt", "pants")
+    edge_lengths: tuple = (0.02, 0.025, 0.03, 0.04)
+    motions: tuple = ("walk", "spin", "arm_swing", "squat")
+    val_motions: tuple = ("run", "jump")
+    val_sequences: int = 2
+    speed_range: tuple = (0.7, 1.4)
+    fps: float = 30.0
+    body_topology: str = "notoes_collapse10pc"
+    checkpoint_every: int = 200
+    val_every: int = 200
+    threads: int | None = None
+
+    def to_json(self) -> dict:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+def sample_material(rng: np.random.Generator) -> Material:
+    """Physical parameters log-uniform over the trained ranges; damping and friction fixed
+    near the scenes' values (they are not network inputs)."""
+    lo = {k: math.log(v[0]) for k, v in F.PARAM_RANGES.items()}
+    hi = {k: math.log(v[1]) for k, v in F.PARAM_RANGES.items()}
+    p = {k: float(math.exp(rng.uniform(lo[k], hi[k]))) for k in F.PARAM_RANGES}
+    return Material(density=p["density"], stretch=p["stretch"], shear=p["shear"], bending=p["bending"],
+                    damping=0.005, friction=float(rng.uniform(0.3, 0.6)))
+
+
+@dataclass
+class Sequence:
+    """One classical rollout: the garment model, body frames, cloth positions (T,N,3) m and
+    velocities (T,N,3) m/s, and what it was made from."""
+
+    model: ClothModel
+    frames: list
+    x: np.ndarray
+    v: np.ndarray
+    pins: np.ndarray
+    spec: dict
+
+
+def _default_scene(cfg: TrainConfig):
+    from ..scene import load_scene
+
+    sc = load_scene(REPO / "scenes" / "default.yaml")
+    sc.body = dict(sc.body, topology=cfg.body_topology)
+    sc.fps = cfg.fps
+    return sc
+
+
+def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Sequence:
+    """Simulate one pool sequence with the classical solver (the physics of the scene)."""
+    from ..scene import GarmentSpec
+    from ..simulate import run_scene
+
+    sc = _default_scene(cfg)
+    mat = Material(**spec["material"])
+    g = GarmentSpec(name=spec["template"], template=spec["template"], params={"edge_length": spec["edge_length"]},
+                    mesh=None, pins="top", edge_length=None, material=mat, where=f"pool {spec['template']}")
+    sc.garments = [g]
+    sc.motion = {"name": spec["motion"], "speed": spec["speed"], "params": {}, "file": None}
+    sc.frames = cfg.frames
+    sc.stepper = "classical"
+    res = run_scene(sc, frames=cfg.frames, progress=progress)
+    body = sc.build_body()
+    motion = sc.build_motion(cfg.frames)
+    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:cfg.frames])).double()
+    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:cfg.frames])).double()
+    with torch.no_grad():
+        G = body.transforms(rot, tr)
+    garment = sc.build_garments()[0]
+    model = ClothModel.from_garment(garment)
+    from ..simulate import body_proxy_faces
+
+    faces = body.faces.numpy()
+    model.body_proxy = body_proxy_faces(model, G, res.body, faces)
+    x = res.garments[garment.name]
+    dt = 1.0 / cfg.fps
+    v = np.zeros_like(x)
+    v[1:] = (x[1:] - x[:-1]) / dt
+    frames = [BodyFrame(res.body[t], faces, G[t].clone()) for t in range(cfg.frames)]  # clone: a view pickles all of G
+    pins = np.stack([model.skinned(G[t]) for t in range(cfg.frames)])
+    spec = dict(spec, vertices=model.num_vertices, stretch_max=res.metrics["stretch_max"],
+                penetration_fraction_max=res.metrics["penetration_fraction_max"])
+    return Sequence(model, frames, x, v, pins, spec)
+
+
+def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
+    """The (training, validation) sequence specs, drawn from the seed."""
+    rng = np.random.default_rng(cfg.seed)
+
+    def spec(motions, default=False):
+        m = Material() if default else sample_material(rng)
+        return {"template": str(rng.choice(cfg.templates)), "edge_length": float(rng.choice(cfg.edge_lengths)),
+                "motion": str(rng.choice(motions)), "speed": float(rng.uniform(*cfg.speed_range)),
+                "material": asdict(m)}
+
+    return [spec(cfg.motions) for _ in range(cfg.sequences)], [spec(cfg.val_motions, True) for _ in range(cfg.val_sequences)]
+
+
+def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple[list, list]:
+    """All pool sequences, simulated once and cached as pickles in ``pool_dir`` (a rerun or
+    resumed run reuses them; each file is written atomically)."""
+    pool_dir.mkdir(parents=True, exist_ok=True)
+    train, val = pool_specs(cfg)
+    out = []
+    jobs = [("train", i, s) for i, s in enumerate(train)] + [("val", i, s) for i, s in enumerate(val)]
+    for kind, i, s in tqdm(jobs, desc="pool (classical rollouts)", disable=not progress):
+        key = f"{kind}_{i:03d}_{s['template']}_{s['motion']}_{s['edge_length']:.3f}_{cfg.frames}.pkl"
+        path = pool_dir / key
+        seq = None
+        if path.is_file():
+            with open(path, "rb") as fh:
+                seq = pickle.load(fh)
+            if seq.spec.get("material") != s["material"]:
+                seq = None
+        if seq is None:
+            seq = make_sequence(s, cfg)
+            tmp = path.with_suffix(".tmp")
+            with open(tmp, "wb") as fh:
+                pickle.dump(seq, fh)
+            os.replace(tmp, path)
+        out.append((kind, seq))
+    return [s for k, s in out if k == "train"], [s for k, s in out if k == "val"]
+
+
+class Trainer:
+    """Owns the network, optimiser, pool and per-garment caches of one training run."""
+
+    def __init__(self, cfg: TrainConfig, train_pool: list, val_pool: list):
+        from ..kernels.mass_spring import ContactSettings
+        from .gnn import ClothGNN
+
+        self.cfg = cfg
+        torch.manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed + 1)
+        self.train_pool, self.val_pool = train_pool, val_pool
+        self.net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), cfg.latent,
+                            cfg.steps, cfg.levels)
+        self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
+        self.contact = ContactSettings()
+        self.dt = 1.0 / cfg.fps
+        self.caches = {}
+        self.it = 0
+        self.log: list[dict] = []
+        self.seconds = 0.0
+
+    def cache(self, seq: Sequence):
+        from .stepper import GarmentCache
+
+        key = id(seq)
+        if key not in self.caches:
+            self.caches[key] = GarmentCache(seq.model, seq.frames[0], self.cfg.levels)
+        return self.caches[key]
+
+    def collision_weight(self, it: int) -> float:
+        a, b = self.cfg.collision_ramp
+        f = (it / max(self.cfg.iterations, 1) - a) / max(b - a, 1e-9)
+        f = min(max(f, 0.0), 1.0)
+        return math.exp((1 - f) * math.log(self.cfg.collision_w0))
+
+    def rollout_length(self, it: int) -> int:
+        return min(self.cfg.max_rollout, 1 + (it * 2 * self.cfg.max_rollout) // max(self.cfg.iterations, 1))
+
+    def lr(self, it: int) -> float:
+        f = it / max(self.cfg.iterations, 1)
+        return self.cfg.lr * (self.cfg.lr_final / self.cfg.lr) ** f
+
+    def net_step(self, seq, cache, x, v, t, kappa_w: float | None = None):
+        """One network step from frame t: (x_new tensor with grad, energy inputs, problem)."""
+        from .stepper import friction_inputs, step_problem
+
+        prob = step_problem(seq.model, cache, x, v, seq.frames[t].vertices, seq.frames[t + 1].vertices,
+                            seq.pins[t], seq.pins[t + 1], self.dt, self.contact)
+        a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask).double()
+        pinned = torch.from_numpy(seq.model.pinned)[:, None]
+        x_new = torch.where(pinned, torch.from_numpy(seq.pins[t + 1]),
+                            torch.from_numpy(prob.x_pred) + F.VEL_SCALE * a)
+        kappa = None if kappa_w is None else self.contact.kappa * kappa_w
+        inputs = friction_inputs(seq.model, prob.inputs, x_new.detach().numpy(), kappa)
+        return x_new, inputs, prob
+
+    def train_iteration(self) -> dict:
+        """One curriculum sample: a rollout of r network steps, one Adam step per step."""
+        from ..kernels.energy import IncrementalPotential
+
+        it = self.it
+        seq = self.train_pool[self.rng.integers(len(self.train_pool))]
+        cache = self.cache(seq)
+        r = self.rollout_length(it)
+        t = int(self.rng.integers(1, len(seq.x) - r))
+        x, v = seq.x[t].copy(), seq.v[t].copy()
+        for g in self.opt.param_groups:
+            g["lr"] = self.lr(it)
+        w = self.collision_weight(it)
+        params = torch.as_tensor(cache.params)
+        floor = float(cache.masses.sum()) * 9.81 * 0.001  # J: lifting the garment by 1 mm
+        scale = None
+        losses = []
+        for k in range(r):
+            x_new, inputs, prob = self.net_step(seq, cache, x, v, t + k, w)
+            E = IncrementalPotential.apply(x_new, params, cache.kernels, inputs)
+            E0 = cache.kernels.energy(prob.x_pred)
+            if scale is None:
+                # the decrease the classical step achieves on this energy: the loss is then
+                # about -1 at the solver's answer whatever the material's stiffness, so stiff
+                # samples do not drown soft ones (the solution is a scale, not a target)
+                scale = max(E0 - cache.kernels.energy(seq.x[t + 1]), floor)
+            # a rollout state far from equilibrium (k > 0) can drop far more than that: its
+            # weight is capped so one bad state does not swamp the batch (a positive detached
+            # weight changes the step size, not the minimiser)
+            loss = (E - E0) / max(scale, float(E0 - E.detach()))
+            self.opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.clip)
+            self.opt.step()
+            xn = x_new.detach().numpy()
+            if not np.isfinite(xn).all():
+                raise PicaError(f"training diverged at iteration {it} (non-finite positions)")
+            v = (xn - x) / self.dt
+            x = xn
+            losses.append(float(loss.detach()))
+        self.it += 1
+        return {"it": it, "loss": float(np.mean(losses)), "rollout": r, "w_collision": w, "lr": self.lr(it)}
+
+    @torch.no_grad()
+    def mean_loss(self, pool: list, states: int = 6) -> float:
+        """Mean one-step training loss (full collision weight) over fixed states of ``pool``."""
+        from ..kernels.energy import IncrementalPotential
+
+        out = []
+        for seq in pool:
+            cache = self.cache(seq)
+            floor = float(cache.masses.sum()) * 9.81 * 0.001
+            for t in np.linspace(1, len(seq.x) - 2, min(states, len(seq.x) - 2)).astype(int):
+                x_new, inputs, prob = self.net_step(seq, cache, seq.x[t], seq.v[t], t, 1.0)
+                E = float(IncrementalPotential.apply(x_new, torch.as_tensor(cache.params), cache.kernels, inputs))
+                E0 = cache.kernels.energy(prob.x_pred)
+                out.append((E - E0) / max(E0 - cache.kernels.energy(seq.x[t + 1]), floor))
+        return float(np.mean(out))
+
+    @torch.no_grad()
+    def validate(self, max_states: int = 12) -> dict:
+        """Mean one-step error (mm) against the pool's classical next states, held-out motions."""
+        errs = []
+        for seq in self.val_pool:
+            cache = self.cache(seq)
+            ts = np.linspace(1, len(seq.x) - 2, min(max_states, len(seq.x) - 2)).astype(int)
+            for t in ts:
+                x_new, _, _ = self.net_step(seq, cache, seq.x[t], seq.v[t], t)
+                errs.append(np.linalg.norm(x_new.numpy() - seq.x[t + 1], axis=1).mean() * 1000)
+        return {"val_step_err_mm": float(np.mean(errs)) if errs else float("nan")}
+
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict:
+        return {"config": self.net.config, "layout": F.FEATURE_LAYOUT, "state_dict": self.net.state_dict(),
+                "opt": self.opt.state_dict(), "it": self.it, "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(), "log": self.log, "train_config": self.cfg.to_json(),
+                "seconds": self.seconds, "dt": self.dt, "contact": asdict(self.contact)}
+
+    def load_state(self, st: dict) -> None:
+        self.net.load_state_dict(st["state_dict"])
+        self.opt.load_state_dict(st["opt"])
+        self.it, self.log, self.seconds = st["it"], st["log"], st["seconds"]
+        self.rng.bit_generator.state = st["rng"]
+        torch.set_rng_state(st["torch_rng"])
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def export_weights(trainer: Trainer, path: Path, extra: dict | None = None) -> None:
+    """Write the inference checkpoint (float32 weights, config, layout, dt, training info)."""
+    sd = {k: v.float() for k, v in trainer.net.state_dict().items()}
+    info = {"iterations": trainer.it, "seconds": trainer.seconds, **(extra or {})}
+    atomic_torch_save({"config": trainer.net.config, "layout": F.FEATURE_LAYOUT, "state_dict": sd,
+                       "dt": trainer.dt, "contact": asdict(trainer.contact), "train_config": trainer.cfg.to_json(),
+                       "train": info}, path)
+
+
+def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume: bool = False,
+          progress: bool = True, name: str = "gnn_default") -> Trainer:
+    """Run (or resume) a training run; writes ``out_dir/{name}.pt`` (weights),
+    ``{name}.json`` (config and summary), ``{name}_log.jsonl`` (per-iteration log) and a
+    resumable ``{name}_state.pt`` every ``checkpoint_every`` iterations and on Ctrl-C."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pool_dir = Path(pool_dir) if pool_dir else out_dir / "pool"
+    train_pool, val_pool = build_pool(cfg, pool_dir, progress)
+    tr = Trainer(cfg, train_pool, val_pool)
+    state_path = out_dir / f"{name}_state.pt"
+    if resume and state_path.is_file():
+        st = torch.load(state_path, map_location="cpu", weights_only=False)
+        if st.get("train_config") != cfg.to_json():
+            raise PicaError(f"{state_path}: was written with another training config; resume with the same "
+                            f"options or start afresh without --resume")
+        tr.load_state(st)
+    log_path = out_dir / f"{name}_log.jsonl"
+
+    def save():
+        atomic_torch_save(tr.state(), state_path)
+        tmp = log_path.with_suffix(".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in tr.log))
+        os.replace(tmp, log_path)
+
+    bar = tqdm(total=cfg.iterations, initial=tr.it, desc="train_gnn", unit="it", disable=not progress)
+    t_start = time.perf_counter() - tr.seconds
+    try:
+        while tr.it < cfg.iterations:
+            rec = tr.train_iteration()
+            tr.seconds = time.perf_counter() - t_start
+            rec["seconds"] = round(tr.seconds, 2)
+            if tr.it % cfg.val_every == 0 or tr.it == cfg.iterations:
+                rec.update(tr.validate())
+            tr.log.append(rec)
+            bar.update(1)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}", r=rec["rollout"],
+                            val=f"{rec.get('val_step_err_mm', float('nan')):.2f}")
+            if tr.it % cfg.checkpoint_every == 0:
+                save()
+            if cfg.minutes is not None and tr.seconds > 60 * cfg.minutes:
+                break
+    except KeyboardInterrupt:
+        save()
+        raise
+    bar.close()
+    save()
+    summary = {"iterations": tr.it, "seconds": round(tr.seconds, 1), "parameters": tr.net.num_parameters(),
+               "final_val_step_err_mm": tr.validate().get("val_step_err_mm"),
+               "pool": [s.spec for s in train_pool], "val_pool": [s.spec for s in val_pool],
+               "machine": _machine()}
+    export_weights(tr, out_dir / f"{name}.pt", {"val_step_err_mm": summary["final_val_step_err_mm"]})
+    tmp = out_dir / f"{name}.json.tmp"
+    tmp.write_text(json.dumps({"train_config": cfg.to_json(), "network": tr.net.config, "summary": summary},
+                              indent=1))
+    os.replace(tmp, out_dir / f"{name}.json")
+    return tr
+
+
+def _machine() -> str:
+    import platform
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}"

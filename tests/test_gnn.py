@@ -1,0 +1,181 @@
+"""Neural stepper pieces: the hierarchical graph, features, network, checkpoints, bad input,
+and a short training run that lowers the loss."""
+import warnings
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import shortest_path
+
+from pica_ti.errors import MeshError, PicaError
+from pica_ti.nn import features as F
+from pica_ti.nn.gnn import ClothGNN
+from pica_ti.nn.graph import build_graph
+
+
+def grid(n):
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+    return np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+
+
+def hops(n, s, r):
+    A = csr_matrix((np.ones(len(s)), (s, r)), shape=(n, n))
+    return shortest_path(A, unweighted=True, directed=False)
+
+
+def test_graph_levels_are_subsets_joined_within_two_hops():
+    n = 24
+    g = build_graph(grid(n), n * n, max_levels=4, target_diameter=8)
+    assert g.num_levels >= 3
+    D = hops(n * n, g.senders[0], g.receivers[0])
+    assert g.diameters[0] == int(D.max())  # double BFS is exact on this grid
+    for l in range(1, g.num_levels):
+        assert set(g.nodes[l]) <= set(g.nodes[l - 1])
+        prev = hops(n * n, g.senders[l - 1], g.receivers[l - 1])
+        d = prev[g.senders[l], g.receivers[l]]
+        assert d.min() >= 1 and d.max() <= 2  # coarse edges join nodes 1-2 finer hops apart
+        # each level roughly halves the hop diameter
+        assert g.diameters[l] <= g.diameters[l - 1] // 2 + 2
+        # both directions of every edge
+        fwd = set(zip(g.senders[l].tolist(), g.receivers[l].tolist()))
+        assert all((r, s) in fwd for s, r in fwd)
+        # the coarse level stays connected
+        Dl = hops(n * n, g.senders[l], g.receivers[l])[np.ix_(g.nodes[l], g.nodes[l])]
+        assert np.isfinite(Dl).all()
+    assert g.diameters[-1] <= 8 or g.num_levels == 4
+
+
+def test_graph_depth_follows_the_garment_size():
+    small = build_graph(grid(6), 36, max_levels=4)
+    large = build_graph(grid(40), 1600, max_levels=4)
+    assert small.num_levels == 1  # a diameter of 10 hops needs no hierarchy
+    assert large.num_levels > small.num_levels
+
+
+def test_graph_rejects_disconnected_meshes():
+    f = grid(4)
+    two = np.concatenate([f, f + 16])
+    with pytest.raises(MeshError, match="2 connected components"):
+        build_graph(two, 32, name="garment 'x'")
+
+
+def test_parameter_normalisation_and_range_notes():
+    lo = [F.PARAM_RANGES[k][0] for k in ("density", "stretch", "shear", "bending")]
+    hi = [F.PARAM_RANGES[k][1] for k in ("density", "stretch", "shear", "bending")]
+    np.testing.assert_allclose(F.normalise_params(lo), -1.0, atol=1e-12)
+    np.testing.assert_allclose(F.normalise_params(hi), 1.0, atol=1e-12)
+    notes = F.out_of_range([0.2, 5000.0, 10.0, 2e-6])
+    assert len(notes) == 1 and "stretch" in notes[0] and "1500" in notes[0]
+
+
+def test_network_is_permutation_equivariant():
+    """Relabelling the vertices relabels the output: no hidden dependence on vertex order."""
+    torch.manual_seed(0)
+    n = 7
+    f = grid(n)
+    g = build_graph(f, n * n, max_levels=2, target_diameter=4)
+    net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), 16, 3, 2).double()
+    N = n * n
+    node = torch.randn(N, len(F.NODE_FEATURES), dtype=torch.double)
+    body = torch.randn(N, len(F.BODY_FEATURES), dtype=torch.double)
+    mask = (torch.rand(N, 1) > 0.5).double()
+    S = [torch.as_tensor(s) for s in g.senders]
+    R = [torch.as_tensor(r) for r in g.receivers]
+    E = [torch.randn(len(s), len(F.EDGE_FEATURES), dtype=torch.double) for s in S]
+    out = net(node, E, S, R, body, mask)
+    perm = torch.randperm(N)
+    inv = torch.argsort(perm)  # new index of old vertex i is inv[i]
+    eperm = [torch.randperm(len(s)) for s in S]
+    out2 = net(node[perm], [e[p] for e, p in zip(E, eperm)], [inv[s][p] for s, p in zip(S, eperm)],
+               [inv[r][p] for r, p in zip(R, eperm)], body[perm], mask[perm])
+    torch.testing.assert_close(out2, out[perm], rtol=1e-10, atol=1e-10)
+    assert out.abs().max() > 1e-3  # not a constant
+
+
+def _save_ckpt(path, net, **over):
+    ck = {"config": net.config, "layout": dict(F.FEATURE_LAYOUT), "state_dict": net.state_dict(), "dt": 1 / 30}
+    ck.update(over)
+    torch.save(ck, path)
+
+
+def test_checkpoint_mismatches_are_named(tmp_path):
+    from pica_ti.nn.stepper import load_checkpoint
+
+    net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), 8, 1, 1)
+    with pytest.raises(PicaError, match="does not exist"):
+        load_checkpoint(tmp_path / "none.pt")
+    bad = tmp_path / "layout.pt"
+    _save_ckpt(bad, net, layout=dict(F.FEATURE_LAYOUT, node=list(F.NODE_FEATURES)[:-1]))
+    with pytest.raises(PicaError, match="node features"):
+        load_checkpoint(bad)
+    arch = tmp_path / "arch.pt"
+    _save_ckpt(arch, net, config=dict(net.config, latent=16))
+    with pytest.raises(PicaError, match="does not match the network architecture"):
+        load_checkpoint(arch)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    with pytest.raises(PicaError, match="cannot read"):
+        load_checkpoint(junk)
+    good = tmp_path / "good.pt"
+    _save_ckpt(good, net)
+    net2, meta = load_checkpoint(good)
+    assert meta["dt"] == pytest.approx(1 / 30)
+
+
+@pytest.fixture(scope="module")
+def tiny_setup(body):
+    """A coarse skirt on the default body, two body frames of a walk."""
+    import torch as T
+
+    from pica_ti.body import linear_blend_skinning
+    from pica_ti.cloth import BodyFrame, ClothModel
+    from pica_ti.garment import Material, make_template
+    from pica_ti.motion import make_motion
+
+    g = make_template("skirt", body, {"edge_length": 0.06, "length": 0.3}, Material(), "skirt")
+    model = ClothModel.from_garment(g)
+    mo = make_motion("walk", frames=3, fps=30, bone_names=body.bone_names)
+    G = body.transforms(T.from_numpy(mo.rotvec).double(), T.from_numpy(mo.root_translation).double())
+    with T.no_grad():
+        bx = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
+    frames = [BodyFrame(bx[t], body.faces.numpy(), G[t]) for t in range(3)]
+    return model, frames
+
+
+def test_untrained_parameters_warn_and_a_floating_garment_is_refused(tiny_setup):
+    from pica_ti.cloth import BodyFrame, ClothModel, ClothState
+    from pica_ti.nn.stepper import NeuralStepper
+
+    model, frames = tiny_setup
+    st = NeuralStepper()
+    stiff = replace(model, material=replace(model.material, stretch=5000.0))
+    x0 = stiff.skinned(frames[0].transforms)
+    with pytest.warns(UserWarning, match=r"stretch = 5000 is outside the trained range \[5, 1500\]"):
+        st.step(stiff, ClothState(x0, np.zeros_like(x0)), frames[0], frames[1], 1 / 30)
+    # the same garment 2 m in front of the body: no body edges at all
+    away = replace(model, rest=model.rest + [0.0, 0.0, 2.0])
+    xa = x0 + [0.0, 0.0, 2.0]
+    far = [BodyFrame(f.vertices, f.faces, f.transforms) for f in frames]
+    with pytest.raises(PicaError, match="no vertex within 0.04 m of the body"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            st.step(away, ClothState(xa, np.zeros_like(xa)), far[0], far[1], 1 / 30)
+
+
+def test_short_training_lowers_the_loss(tmp_path):
+    """A tiny network on a tiny garment: the mean energy loss on fixed states drops."""
+    from pica_ti.nn.train import TrainConfig, Trainer, build_pool
+
+    cfg = TrainConfig(seed=3, iterations=60, latent=16, steps=2, levels=2, sequences=1, frames=8,
+                      templates=("skirt",), edge_lengths=(0.06,), motions=("walk",), val_sequences=0,
+                      max_rollout=2, lr=1e-3, lr_final=1e-3, collision_w0=1.0)
+    train_pool, val_pool = build_pool(cfg, tmp_path / "pool", progress=False)
+    tr = Trainer(cfg, train_pool, val_pool)
+    before = tr.mean_loss(train_pool)
+    for _ in range(cfg.iterations):
+        tr.train_iteration()
+    after = tr.mean_loss(train_pool)
+    assert after < before - 0.3 * abs(before), (before, after)

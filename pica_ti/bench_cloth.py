@@ -29,6 +29,9 @@ SETTINGS = {
     "implicit n8 cg128 (default)": ("classical", dict()),
     "implicit direct n8": ("classical", dict(linear_solver="direct")),
     "explicit auto": ("explicit", dict()),
+    "neural (GNN, committed checkpoint)": ("neural", dict()),
+    "neural raw (no projection, no strain limit)": ("neural", dict(project_collisions=False, strain_limit=None)),
+    "neural+n1 (GNN guess, then implicit n1 cg30)": ("neural", dict(refine=1, refine_cg=32)),
 }
 
 
@@ -61,8 +64,10 @@ def _rollout(stepper, m, frames_b, dt, progress=None):
     return states, times, pen
 
 
-def run_cloth_benchmark(quick: bool = False, sizes: list[str] | None = None) -> dict:
-    """Speed against error of every setting in SETTINGS; returns a JSON-able dict."""
+def run_cloth_benchmark(quick: bool = False, sizes: list[str] | None = None, settings: list[str] | None = None) -> dict:
+    """Speed against error of every setting in SETTINGS (or those whose name starts with one
+    of ``settings``); returns a JSON-able dict."""
+    chosen = {k: v for k, v in SETTINGS.items() if not settings or any(k.startswith(p) for p in settings)}
     fps = 30.0
     dt = 1.0 / fps
     frames = 16 if quick else 31  # frame 30 is one second in
@@ -71,11 +76,11 @@ def run_cloth_benchmark(quick: bool = False, sizes: list[str] | None = None) -> 
            "reference": REFERENCE, "rows": []}
     for size in sizes:
         m, fb = _scene(SIZES[size], frames, fps)
-        bar = tqdm(total=(frames - 1) * (len(SETTINGS) + 1), desc=f"cloth {size} ({m.num_vertices} verts)")
+        bar = tqdm(total=(frames - 1) * (len(chosen) + 1), desc=f"cloth {size} ({m.num_vertices} verts)")
         ref_stepper = make_stepper("classical", **REFERENCE)
         ref, ref_t, ref_pen = _rollout(ref_stepper, m, fb, dt, bar)
         out["rows"].append(_row(size, m, "reference (tight tolerance)", ref_t, ref_pen, ref, ref, None, None))
-        for name, (kind, opts) in SETTINGS.items():
+        for name, (kind, opts) in chosen.items():
             st = make_stepper(kind, **opts)
             states, times, pen = _rollout(st, m, fb, dt, bar)
             # one-frame error from identical reference states

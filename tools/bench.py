@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Benchmarks: speed against error of the cloth solvers, and the Gaussian splatter.
 
-    python tools/bench.py --out bench.json [--quick] [--only cloth|splat] [--sizes 1k,5k]
+    python tools/bench.py --out bench.json [--quick] [--only cloth|splat] [--sizes 1k,5k] [--settings implicit,neural]
 
 Writes machine-readable JSON (atomically) and prints a table. Timings are of this machine;
 the JSON's "machine" block says which.
@@ -28,6 +28,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
     ap.add_argument("--only", choices=("cloth", "splat"))
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
+    ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
+                                       "(e.g. 'implicit n1,neural'); the reference always runs")
     args = ap.parse_args(argv)
 
     from pica_ti.export import atomic_write_json
@@ -37,7 +39,8 @@ def main(argv=None) -> int:
         from pica_ti.bench_cloth import run_cloth_benchmark
 
         sizes = args.sizes.split(",") if args.sizes else None
-        result["cloth"] = run_cloth_benchmark(quick=args.quick, sizes=sizes)
+        settings = args.settings.split(",") if args.settings else None
+        result["cloth"] = run_cloth_benchmark(quick=args.quick, sizes=sizes, settings=settings)
         atomic_write_json(args.out, result)  # keep what is done if the splat part is interrupted
         print(table(result["cloth"]["rows"], ["size", "vertices", "setting", "ms_per_frame", "fps",
                                               "step_err_mean_mm", "step_err_max_mm", "rollout_err_mean_mm",

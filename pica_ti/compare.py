@@ -1,0 +1,218 @@
+"""Neural-vs-classical comparison: speed against error on the same scenes (tools/compare.py).
+
+For each scene, the *reference* is the classical implicit solver run to a tight tolerance.
+Every method is measured two ways:
+
+* **one step from identical states**: states sampled along the reference rollout; each
+  method takes one step of the scene's dt from the same state as the reference; the error
+  is the vertex distance to the reference step (mean and max, mm), and the **energy gap** is
+  ``(E(x_method) - E(x_ref)) / (E(x_guess) - E(x_ref))`` on the reference's final-pass
+  incremental potential, where x_guess is the inertial guess ``x_t + dt v_t`` with pins at
+  their targets: the share of the reference's energy decrease the method leaves undone
+  (0 = as good as the reference, 1 = no better than not solving, negative = lower energy);
+* **rollout**: the method simulates the scene on its own; ``rollout_err_mm`` is the mean
+  vertex distance to the reference rollout after one second, plus the health metrics and
+  ``ms_per_frame`` (stepping only, the first step, which compiles kernels, excluded).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .bench_cloth import REFERENCE
+from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
+from .errors import PicaError
+
+#: method name -> (stepper name, options). "reference" is the converged classical solver.
+METHODS = {
+    "reference": ("classical", dict(REFERENCE)),  # the cloth benchmark's converged setting
+    "classical": ("classical", {}),
+    "classical-n3": ("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64)),
+    "classical-n1": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
+    "neural": ("neural", {}),
+    "neural-raw": ("neural", dict(project_collisions=False, strain_limit=None)),
+    "neural+n1": ("neural", dict(refine=1, refine_cg=32)),  # the same solver work as classical-n1
+    "skinned": ("skinned", {}),
+}
+DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n1", "neural", "neural-raw", "neural+n1",
+                   "skinned")
+
+
+def make_method(name: str, substeps, checkpoint=None):
+    """A configured stepper for comparison method ``name`` (see METHODS)."""
+    if name not in METHODS:
+        raise PicaError(f"unknown method {name!r} (expected one of {', '.join(METHODS)})")
+    stepper, opts = METHODS[name]
+    opts = dict(opts)
+    if stepper == "neural" and checkpoint is not None:
+        opts["checkpoint"] = checkpoint
+    st = make_stepper(stepper, **({} if stepper == "skinned" else {"substeps": substeps}), **opts)
+    st.name = name
+    return st
+
+
+@dataclass
+class SceneSetup:
+    """A scene's garment models, body frames and dt (built once, shared by all methods)."""
+
+    name: str
+    dt: float
+    models: list
+    frames: list
+    body_x: np.ndarray
+    faces: np.ndarray
+
+
+def setup_scene(scene, frames: int) -> SceneSetup:
+    """Body frames and garment models of ``scene`` over ``frames`` frames."""
+    from .body import linear_blend_skinning
+    from .simulate import body_proxy_faces
+
+    body = scene.build_body()
+    motion = scene.build_motion(frames)
+    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:frames])).double()
+    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:frames])).double()
+    with torch.no_grad():
+        G = body.transforms(rot, tr)
+        body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
+    faces = body.faces.numpy()
+    models = [ClothModel.from_garment(g) for g in scene.build_garments()]
+    for m in models:
+        m.body_proxy = body_proxy_faces(m, G, body_x, faces)
+    return SceneSetup(scene.name, 1.0 / scene.fps, models, [BodyFrame(body_x[t], faces, G[t]) for t in range(frames)],
+                      body_x, faces)
+
+
+def one_step_errors(setup: SceneSetup, ref_traj: dict, methods: dict, states: int) -> dict:
+    """Per method: step_err_mean_mm, step_err_max_mm, energy_gap (means over sampled states).
+
+    ref_traj: garment name -> (T,N,3) reference positions; velocities are taken as backward
+    differences (exact for one implicit substep). methods: name -> stepper; the reference
+    stepper must be among them under "reference"."""
+    ref = methods["reference"]
+    T = len(next(iter(ref_traj.values())))
+    ts = np.unique(np.linspace(1, T - 2, min(states, T - 2)).astype(int))
+    acc = {name: {"mean": [], "max": [], "gap": []} for name in methods if name != "reference"}
+    for model in setup.models:
+        X = ref_traj[model.name]
+        for t in ts:
+            st = ClothState(X[t].copy(), (X[t] - X[t - 1]) / setup.dt)
+            b0, b1 = setup.frames[t], setup.frames[t + 1]
+            x_ref = ref.step(model, st, b0, b1, setup.dt).x
+            inputs = ref.last_inputs
+            K = ref.kernels_for(model, b0)
+            K.set_inputs(inputs)
+            guess = st.x + setup.dt * st.v
+            pin = model.skinned(b1.transforms)
+            guess[model.pinned] = pin[model.pinned]
+            E_ref, E_guess = K.energy(x_ref), K.energy(guess)
+            for name, m in methods.items():
+                if name == "reference":
+                    continue
+                x = m.step(model, ClothState(st.x.copy(), st.v.copy()), b0, b1, setup.dt).x
+                K.set_inputs(inputs)
+                d = np.linalg.norm(x - x_ref, axis=1) * 1000.0
+                acc[name]["mean"].append(d.mean())
+                acc[name]["max"].append(d.max())
+                acc[name]["gap"].append((K.energy(x) - E_ref) / max(E_guess - E_ref, 1e-300))
+    return {name: {"step_err_mean_mm": float(np.mean(a["mean"])), "step_err_max_mm": float(np.max(a["max"])),
+                   "energy_gap": float(np.mean(a["gap"])), "states": int(len(a["mean"]))}
+            for name, a in acc.items()}
+
+
+def compare_scene(scene, methods=DEFAULT_METHODS, frames: int | None = None, states: int = 8,
+                  checkpoint=None, progress: bool = True) -> dict:
+    """The comparison report of one scene: {method: metrics} (see the module docstring)."""
+    from .simulate import run_scene
+
+    n = frames or int(round(scene.fps)) + 1  # one second after the initial frame
+    methods = list(methods)
+    if "reference" not in methods:
+        methods.insert(0, "reference")
+    steppers = {name: make_method(name, scene.substeps, checkpoint) for name in methods}
+    setup = setup_scene(scene, n)
+    rolls = {}
+    for name in methods:
+        res = run_scene(scene, frames=n, progress=progress, stepper_obj=steppers[name])
+        rolls[name] = res
+    ref = rolls["reference"]
+    # one-step comparisons at the scene's dt without substeps: the same step for everyone
+    one = {name: make_method(name, 1, checkpoint) for name in methods}
+    steps = one_step_errors(setup, ref.garments, one, states)
+    report = {}
+    for name in methods:
+        r = rolls[name]
+        m = r.metrics
+        last = {g: np.linalg.norm(r.garments[g][-1] - ref.garments[g][-1], axis=1).mean() * 1000.0 for g in r.garments}
+        report[name] = {"ms_per_frame": m["ms_per_frame"], "rollout_err_mm": float(np.mean(list(last.values()))),
+                        "rollout_seconds": (n - 1) / scene.fps,
+                        "penetration_fraction_max": m["penetration_fraction_max"], "stretch_max": m["stretch_max"],
+                        "any_nan": m["any_nan"], "max_speed": m["max_speed"],
+                        **(steps.get(name) or {"step_err_mean_mm": 0.0, "step_err_max_mm": 0.0, "energy_gap": 0.0,
+                                               "states": 0})}
+    report["_scene"] = {"vertices": {g.name: g.num_vertices for g in setup.models}, "dt": setup.dt, "frames": n}
+    return report
+
+
+def report_markdown(reports: dict, machine: str) -> str:
+    """reports {scene: compare_scene(...)} as a markdown table per scene."""
+    lines = ["# Neural vs classical: speed against error", "", f"Machine: {machine}.", "",
+             "Errors against the converged classical solver (`reference`); one-step errors from identical "
+             "states, rollout error after one second; energy gap = share of the reference's energy decrease "
+             "left undone.", ""]
+    cols = ("ms_per_frame", "step_err_mean_mm", "step_err_max_mm", "energy_gap", "rollout_err_mm",
+            "penetration_fraction_max", "stretch_max", "any_nan")
+    for scene, rep in reports.items():
+        meta = rep.get("_scene", {})
+        lines += [f"## {scene} ({', '.join(f'{k}: {v} vertices' for k, v in meta.get('vertices', {}).items())}, "
+                  f"dt = {meta.get('dt', 0):.4f} s)", "",
+                  "| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+        for name, r in rep.items():
+            if name.startswith("_"):
+                continue
+            cells = []
+            for c in cols:
+                v = r[c]
+                cells.append(str(v) if isinstance(v, bool) else (f"{v:.4f}" if c in ("energy_gap", "penetration_fraction_max")
+                                                                 else f"{v:.3g}" if c != "ms_per_frame" else f"{v:.1f}"))
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def plot_speed_vs_error(reports: dict, path) -> None:
+    """Time per frame against one-step mean error, one point per method and setting."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    markers = "osD^v<>px*"
+    for i, (scene, rep) in enumerate(reports.items()):
+        for name, r in rep.items():
+            if name.startswith("_") or name == "reference":
+                continue
+            ax.scatter(r["ms_per_frame"], max(r["step_err_mean_mm"], 1e-3), marker=markers[i % len(markers)],
+                       label=f"{scene}: {name}")
+            ax.annotate(name, (r["ms_per_frame"], max(r["step_err_mean_mm"], 1e-3)), fontsize=7,
+                        xytext=(3, 3), textcoords="offset points")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("time per frame (ms)")
+    ax.set_ylabel("one-step mean error vs converged (mm)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=6, loc="best")
+    fig.tight_layout()
+    from pathlib import Path
+
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=130)
+    plt.close(fig)
+    import os
+
+    os.replace(tmp, path)

@@ -1,0 +1,74 @@
+"""tools/compare.py on a tiny scene: report files, the reference's own error is zero, the
+classical default is close to it, skinning alone is not, and a rerun resumes."""
+import json
+import subprocess
+import sys
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TINY = """name: tiny
+body: {model: anny, topology: notoes_collapse10pc}
+garments:
+  - {name: skirt, template: skirt, params: {length: 0.3, edge_length: 0.06}, material: {density: 0.2, stretch: 50.0, shear: 10.0, bending: 2.0e-6, damping: 0.005, friction: 0.5}}
+motion: {name: run}
+simulation: {fps: 30, frames: 6, stepper: classical}
+"""
+
+
+def run(args):
+    return subprocess.run([sys.executable, str(ROOT / "tools" / "compare.py"), *args], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cmp")
+    (d / "tiny.yaml").write_text(TINY)
+    p = run(["--scene", str(d / "tiny.yaml"), "--out", str(d / "out"), "--frames", "5", "--states", "2",
+             "--methods", "reference,classical,neural,skinned", "--quiet"])
+    assert p.returncode == 0, p.stderr
+    return d, json.loads((d / "out" / "report.json").read_text())
+
+
+def test_report_contents(report):
+    d, rep = report
+    r = rep["scenes"]["tiny"]
+    keys = {"ms_per_frame", "step_err_mean_mm", "step_err_max_mm", "rollout_err_mm", "energy_gap",
+            "penetration_fraction_max", "stretch_max", "any_nan"}
+    for m in ("reference", "classical", "neural", "skinned"):
+        assert keys <= set(r[m]), m
+        assert r[m]["any_nan"] is False
+    assert r["reference"]["rollout_err_mm"] == 0.0
+    # the default classical setting is within a millimetre of the converged step and leaves
+    # almost none of its energy decrease undone; skinning alone leaves most of it
+    assert r["classical"]["step_err_mean_mm"] < 1.0
+    assert abs(r["classical"]["energy_gap"]) < 0.02
+    assert r["skinned"]["energy_gap"] > 0.5
+    assert r["skinned"]["step_err_mean_mm"] > 5 * r["classical"]["step_err_mean_mm"]
+    md = (d / "out" / "report.md").read_text()
+    assert all(f"| {m} |" in md for m in ("reference", "classical", "neural", "skinned"))
+    png = (d / "out" / "speed_vs_error.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_rerun_reuses_finished_scenes(report):
+    d, _ = report
+    part = d / "out" / "scenes" / "tiny.json"
+    saved = json.loads(part.read_text())
+    saved["report"]["reference"]["ms_per_frame"] = -1.0  # a marker only a reuse can carry over
+    part.write_text(json.dumps(saved))
+    p = run(["--scene", str(d / "tiny.yaml"), "--out", str(d / "out"), "--frames", "5", "--states", "2",
+             "--methods", "reference,classical,neural,skinned", "--quiet"])
+    assert p.returncode == 0, p.stderr
+    assert json.loads((d / "out" / "report.json").read_text())["scenes"]["tiny"]["reference"]["ms_per_frame"] == -1.0
+
+
+def test_bad_options_are_named(tmp_path):
+    (tmp_path / "tiny.yaml").write_text(TINY)
+    p = run(["--scene", str(tmp_path / "tiny.yaml"), "--out", str(tmp_path / "o"), "--methods", "reference,magic"])
+    assert p.returncode == 2 and "unknown method 'magic'" in p.stderr
+    p = run(["--scene", str(tmp_path / "missing.yaml"), "--out", str(tmp_path / "o")])
+    assert p.returncode == 2 and "missing.yaml" in p.stderr

@@ -16,11 +16,9 @@ Every method is measured two ways:
 """
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from .bench_cloth import REFERENCE
 from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
@@ -68,17 +66,9 @@ class SceneSetup:
 
 def setup_scene(scene, frames: int) -> SceneSetup:
     """Body frames and garment models of ``scene`` over ``frames`` frames."""
-    from .body import linear_blend_skinning
-    from .simulate import body_proxy_faces
+    from .simulate import body_motion, body_proxy_faces
 
-    body = scene.build_body()
-    motion = scene.build_motion(frames)
-    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:frames])).double()
-    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:frames])).double()
-    with torch.no_grad():
-        G = body.transforms(rot, tr)
-        body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
-    faces = body.faces.numpy()
+    G, body_x, faces = body_motion(scene.build_body(), scene.build_motion(frames), frames)
     models = [ClothModel.from_garment(g) for g in scene.build_garments()]
     for m in models:
         m.body_proxy = body_proxy_faces(m, G, body_x, faces)

@@ -65,14 +65,7 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     motion = scene.build_motion(n)
     garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
     dt = 1.0 / scene.fps
-    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:n])).double()
-    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:n])).double()
-    with torch.no_grad():
-        G = body.transforms(rot, tr)
-        from .body import linear_blend_skinning
-
-        body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
-    faces = body.faces.numpy()
+    G, body_x, faces = body_motion(body, motion, n)
     frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
     models = [ClothModel.from_garment(g) for g in garments]
     # a garment may name its own stepper (a tight shirt that LBS serves needs no simulation)
@@ -181,6 +174,19 @@ def _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_
     summary["per_frame"] = [{"frame": t, **worst([per_frame[name][t] for name in per_frame])}
                             for t in range(n)] if models else []
     return summary
+
+
+def body_motion(body, motion, n: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """The first ``n`` frames of ``motion`` on ``body``: skinning transforms G (n,J,4,4),
+    body vertices (n,V,3) m and faces (F,3), in float64."""
+    from .body import linear_blend_skinning
+
+    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:n])).double()
+    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:n])).double()
+    with torch.no_grad():
+        G = body.transforms(rot, tr)
+        body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
+    return G, body_x, body.faces.numpy()
 
 
 PROXY_MARGIN = 0.15  # m: how far cloth may stray from its skinned position towards the body

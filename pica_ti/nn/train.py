@@ -107,7 +107,7 @@ def _default_scene(cfg: TrainConfig):
 def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Sequence:
     """Simulate one pool sequence with the classical solver (the physics of the scene)."""
     from ..scene import GarmentSpec
-    from ..simulate import run_scene
+    from ..simulate import body_motion, body_proxy_faces, run_scene
 
     sc = _default_scene(cfg)
     mat = Material(**spec["material"])
@@ -118,17 +118,10 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
     sc.frames = cfg.frames
     sc.stepper = "classical"
     res = run_scene(sc, frames=cfg.frames, progress=progress)
-    body = sc.build_body()
-    motion = sc.build_motion(cfg.frames)
-    rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:cfg.frames])).double()
-    tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:cfg.frames])).double()
-    with torch.no_grad():
-        G = body.transforms(rot, tr)
+    G, _, _ = body_motion(sc.build_body(), sc.build_motion(cfg.frames), cfg.frames)
     garment = sc.build_garments()[0]
     model = ClothModel.from_garment(garment)
-    from ..simulate import body_proxy_faces
-
-    faces = body.faces.numpy()
+    faces = sc.build_body().faces.numpy()
     model.body_proxy = body_proxy_faces(model, G, res.body, faces)
     x = res.garments[garment.name]
     dt = 1.0 / cfg.fps

@@ -60,8 +60,6 @@ class SceneSetup:
     dt: float
     models: list
     frames: list
-    body_x: np.ndarray
-    faces: np.ndarray
 
 
 def setup_scene(scene, frames: int) -> SceneSetup:
@@ -72,8 +70,7 @@ def setup_scene(scene, frames: int) -> SceneSetup:
     models = [ClothModel.from_garment(g) for g in scene.build_garments()]
     for m in models:
         m.body_proxy = body_proxy_faces(m, G, body_x, faces)
-    return SceneSetup(scene.name, 1.0 / scene.fps, models, [BodyFrame(body_x[t], faces, G[t]) for t in range(frames)],
-                      body_x, faces)
+    return SceneSetup(scene.name, 1.0 / scene.fps, models, [BodyFrame(body_x[t], faces, G[t]) for t in range(frames)])
 
 
 def one_step_errors(setup: SceneSetup, ref_traj: dict, methods: dict, states: int) -> dict:

@@ -11,7 +11,6 @@
 The bounds are the measured figures of the committed checkpoint with a margin (README,
 "Neural stepper"); they are looser than the issue's targets where the network misses them.
 """
-import math
 import warnings
 
 import numpy as np

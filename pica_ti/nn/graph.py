@@ -57,7 +57,7 @@ def _centre_and_diameter(A: sp.csr_matrix) -> tuple[int, int]:
     """An approximate graph centre (midpoint of a double-BFS diameter path) and the diameter."""
     d0 = _hops_from(A, 0)
     far = int(np.argmax(np.where(np.isfinite(d0), d0, -1)))
-    order, pred = breadth_first_order(A, far, directed=False, return_predecessors=True)
+    _, pred = breadth_first_order(A, far, directed=False, return_predecessors=True)
     d1 = _hops_from(A, far)
     other = int(np.argmax(np.where(np.isfinite(d1), d1, -1)))
     path = [other]

@@ -20,7 +20,6 @@ the trainer share it, so the network is trained on exactly what it sees at run t
 """
 from __future__ import annotations
 
-import math
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -52,7 +51,6 @@ class StepProblem:
     mask: torch.Tensor
     x_pred: np.ndarray  # (N,3) inertial guess plus one block-Jacobi step, pins at their targets, m
     inputs: StepInputs  # energy inputs (contacts tracked from x_t; friction lam not yet set)
-    p0: np.ndarray  # (N,3) body point of each contact at the start of the step
 
 
 class GarmentCache:
@@ -97,7 +95,7 @@ def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: n
     body = F.body_features(x_t, x_pred, cset, p0)
     return StepProblem(torch.from_numpy(node), [torch.from_numpy(e) for e in edges], cache.static.senders,
                        cache.static.receivers, torch.from_numpy(body),
-                       torch.from_numpy(cset.active.astype(np.float32)[:, None]), x_pred, inputs, p0)
+                       torch.from_numpy(cset.active.astype(np.float32)[:, None]), x_pred, inputs)
 
 
 def friction_inputs(model: ClothModel, inputs: StepInputs, x_solved: np.ndarray, kappa: float | None = None) -> StepInputs:

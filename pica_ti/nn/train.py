@@ -17,13 +17,12 @@ one-step error against the classical step is logged as the validation curve.
 """
 from __future__ import annotations
 
-import copy
 import json
 import math
 import os
 import pickle
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -229,6 +228,15 @@ class Trainer:
         inputs = friction_inputs(seq.model, prob.inputs, x_new.detach().numpy(), kappa)
         return x_new, inputs, prob
 
+    @staticmethod
+    def loss_scale(cache, seq: Sequence, t: int, E0: float) -> float:
+        """J: the decrease the classical step from frame t achieves on the loaded energy (at
+        least that of lifting the garment by 1 mm). The loss is then about -1 at the
+        solver's answer whatever the material's stiffness, so stiff samples do not drown
+        soft ones; the solution is a weight, not a target."""
+        floor = float(cache.masses.sum()) * 9.81 * 0.001
+        return max(E0 - cache.kernels.energy(seq.x[t + 1]), floor)
+
     def train_iteration(self) -> dict:
         """One curriculum sample: a rollout of r network steps, one Adam step per step."""
         from ..kernels.energy import IncrementalPotential
@@ -243,7 +251,6 @@ class Trainer:
             g["lr"] = self.lr(it)
         w = self.collision_weight(it)
         params = torch.as_tensor(cache.params)
-        floor = float(cache.masses.sum()) * 9.81 * 0.001  # J: lifting the garment by 1 mm
         scale = None
         losses = []
         for k in range(r):
@@ -251,10 +258,7 @@ class Trainer:
             E = IncrementalPotential.apply(x_new, params, cache.kernels, inputs)
             E0 = cache.kernels.energy(prob.x_pred)
             if scale is None:
-                # the decrease the classical step achieves on this energy: the loss is then
-                # about -1 at the solver's answer whatever the material's stiffness, so stiff
-                # samples do not drown soft ones (the solution is a scale, not a target)
-                scale = max(E0 - cache.kernels.energy(seq.x[t + 1]), floor)
+                scale = self.loss_scale(cache, seq, t, E0)
             # a rollout state far from equilibrium (k > 0) can drop far more than that: its
             # weight is capped so one bad state does not swamp the batch (a positive detached
             # weight changes the step size, not the minimiser)
@@ -280,12 +284,11 @@ class Trainer:
         out = []
         for seq in pool:
             cache = self.cache(seq)
-            floor = float(cache.masses.sum()) * 9.81 * 0.001
             for t in np.linspace(1, len(seq.x) - 2, min(states, len(seq.x) - 2)).astype(int):
                 x_new, inputs, prob = self.net_step(seq, cache, seq.x[t], seq.v[t], t, 1.0)
                 E = float(IncrementalPotential.apply(x_new, torch.as_tensor(cache.params), cache.kernels, inputs))
                 E0 = cache.kernels.energy(prob.x_pred)
-                out.append((E - E0) / max(E0 - cache.kernels.energy(seq.x[t + 1]), floor))
+                out.append((E - E0) / self.loss_scale(cache, seq, t, E0))
         return float(np.mean(out))
 
     @torch.no_grad()

@@ -102,13 +102,20 @@ def _row(size, m, name, times, pen, states, ref, step_errs, stepper):
     row = {"size": size, "vertices": int(m.num_vertices), "setting": name,
            "ms_per_frame": float(1000 * t.mean()), "fps": float(1.0 / t.mean()),
            "rollout_err_mean_mm": float(1000 * roll.mean()), "rollout_err_max_mm": float(1000 * roll.max()),
-           "penetration_fraction_max": float(max(pen)), "any_nan": bool(not np.isfinite(states[-1].x).all())}
+           "penetration_fraction_max": float(max(pen)),
+           "stretch_max": float(max(_stretch(m, s.x) for s in states)),
+           "any_nan": bool(not np.isfinite(states[-1].x).all())}
     if step_errs is not None:
         row["step_err_mean_mm"] = float(1000 * step_errs.mean())
         row["step_err_max_mm"] = float(1000 * step_errs.max())
     if stepper is not None and getattr(stepper, "report", None) is not None:
         row["substeps"] = int(stepper.report.substeps)
     return row
+
+
+def _stretch(m, x: np.ndarray) -> float:
+    """Largest edge length over rest length."""
+    return float((np.linalg.norm(x[m.edges[:, 0]] - x[m.edges[:, 1]], axis=1) / m.rest_lengths).max())
 
 
 def machine() -> dict:

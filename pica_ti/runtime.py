@@ -3,7 +3,9 @@
 The backend and the floating-point precision come from one setting: the arguments of
 :func:`init`, falling back to the environment variables ``PICA_TI_ARCH`` (``cpu`` default,
 ``cuda``, ``vulkan``) and ``PICA_TI_PRECISION`` (``f32`` default, ``f64`` for gradient
-checks). Kernels ask :func:`real` for their float type and call :func:`ensure` first.
+checks); ``PICA_TI_THREADS`` caps the CPU backend's threads (default: every core), e.g. 1
+for a background job beside another one, where two threads per core run several times
+slower than one. Kernels ask :func:`real` for their float type and call :func:`ensure` first.
 """
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ ARCHS = ("cpu", "cuda", "vulkan")
 PRECISIONS = ("f32", "f64")
 ENV_ARCH = "PICA_TI_ARCH"
 ENV_PRECISION = "PICA_TI_PRECISION"
+ENV_THREADS = "PICA_TI_THREADS"
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,16 @@ def _resolve(arch: str | None, precision: str | None) -> RuntimeConfig:
     return RuntimeConfig(arch, precision)
 
 
+def cpu_threads() -> int | None:
+    """The CPU thread cap from ``$PICA_TI_THREADS`` (None: unset, every core)."""
+    threads = os.environ.get(ENV_THREADS, "").strip()
+    if not threads:
+        return None
+    if not threads.isdigit() or int(threads) < 1:
+        raise PicaError(f"${ENV_THREADS} must be a positive integer (CPU threads), got {threads!r}")
+    return int(threads)
+
+
 def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig:
     """Initialise Taichi (idempotent); re-initialises only when the setting changes.
 
@@ -66,8 +79,9 @@ def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig
         return cfg
     ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[cfg.arch]
     ti_float = ti.f64 if cfg.precision == "f64" else ti.f32
-    # cpu_max_num_threads left at default: Taichi uses every core, which is what we want.
-    ti.init(arch=ti_arch, default_fp=ti_float, default_ip=ti.i32, log_level=ti.WARN, offline_cache=True)
+    threads = cpu_threads()
+    extra = {} if threads is None else {"cpu_max_num_threads": threads}
+    ti.init(arch=ti_arch, default_fp=ti_float, default_ip=ti.i32, log_level=ti.WARN, offline_cache=True, **extra)
     got = ti.lang.impl.current_cfg().arch
     if got != ti_arch:
         raise PicaError(f"Taichi backend {cfg.arch!r} was asked for but is not available here (got {got})")

@@ -44,3 +44,15 @@ def test_hard_scenes_cover_the_issue_list():
     assert s.motion["params"]["rate"] == 3.0
     s = load_scene(SCENE_DIR / "hard" / "dt_15.yaml")
     assert s.fps == 15
+
+
+def test_spin_3rps_stays_stable_over_its_full_length():
+    """The 3 rev/s spin over all its 1.5 s: the hem swings onto the shins after 1.3 s, far
+    outside the body proxy chosen from the skinned dress (before the proxy grew, 0.5% of the
+    dress ended up inside the legs and stretch reached 1.75)."""
+    scene = load_scene(SCENE_DIR / "hard" / "spin_3rps.yaml")
+    assert scene.frames == 45
+    m = run_scene(scene, "classical", scene.frames, progress=False).metrics
+    assert not m["any_nan"] and m["max_speed"] < 20.0
+    assert m["penetration_fraction_max"] < 0.01
+    assert m["stretch_max"] < 1.5

@@ -165,3 +165,43 @@ def test_bad_solver_settings_are_clear():
         make_stepper("classical", substeps=0)
     with pytest.raises(PicaError, match="substeps"):
         make_stepper("explicit", substeps=-2)
+
+
+def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
+    """A body part outside the precomputed proxy still collides once the cloth comes near it:
+    its faces join the proxy and the contact is the exact nearest point on it."""
+    from pica_ti.kernels.mass_spring import ContactSettings, _BodyContacts
+
+    body = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0, 0.1, 0],      # face 0, in the proxy
+                     [0.9, -0.1, 0], [1.1, -0.1, 0], [1.0, 0.1, 0]])    # face 1, outside it
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    v, f, _ = sheet(3, size=0.02)
+    m = model(v, f, [])
+    m.body_proxy = np.array([0])
+    bc = _BodyContacts(m, faces, len(body))
+    s = ContactSettings()
+    free = np.ones(len(v), bool)
+    far = v + [0.5, 0, 0.5]  # 0.5 m above the gap between the faces: out of every reach
+    c = bc.contacts(far, body, body, s, free)
+    assert bc.grown == 0 and not c.active.any() and len(bc.faces) == 1
+    near = v - v.mean(0) + [1.0, 0.0, 0.01]  # 1 cm above face 1
+    c = bc.contacts(near, body, body, s, free)
+    assert bc.grown == 1 and len(bc.faces) == 2
+    assert c.active.all()
+    # face 1 is the plane z = 0 and every point projects inside it
+    np.testing.assert_allclose(c.point, near * [1, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(c.normal, np.tile([0, 0, 1.0], (len(v), 1)), atol=1e-6)
+    m.body_proxy = np.zeros(0, np.int64)  # an empty proxy: the scene has no body contact
+    bc = _BodyContacts(m, faces, len(body))
+    assert not bc.contacts(near, body, body, s, free).active.any() and bc.grown == 0
+
+
+@pytest.mark.parametrize("value,expected", [("", None), ("1", 1), (" 2 ", 2), ("0", PicaError), ("two", PicaError),
+                                            ("-1", PicaError)])
+def test_thread_cap_setting(monkeypatch, value, expected):
+    monkeypatch.setenv(runtime.ENV_THREADS, value)
+    if expected is PicaError:
+        with pytest.raises(PicaError, match="PICA_TI_THREADS must be a positive integer"):
+            runtime.cpu_threads()
+    else:
+        assert runtime.cpu_threads() == expected

@@ -1,7 +1,11 @@
 #!/usr/bin/env python
 """Benchmarks: speed against error of the cloth solvers, and the Gaussian splatter.
 
-    python tools/bench.py --out bench.json [--quick] [--only cloth|splat] [--sizes 1k,5k] [--settings implicit,neural]
+    python tools/bench.py --out bench.json [--quick] [--only cloth|splat|newton] [--sizes 1k,5k] [--settings implicit,neural]
+
+``--only newton`` runs the optional side-by-side with the ``newton`` package's VBD and XPBD
+cloth solvers (pica_ti/bench_newton.py; needs the ``bench`` extra: ``pip install -e .[bench]``).
+It runs only when asked for.
 
 Writes machine-readable JSON (atomically) and prints a table. Timings are of this machine;
 the JSON's "machine" block says which.
@@ -26,7 +30,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
-    ap.add_argument("--only", choices=("cloth", "splat"))
+    ap.add_argument("--only", choices=("cloth", "splat", "newton"),
+                    help="one benchmark; 'newton' (the optional Newton VBD/XPBD side-by-side) runs only when named")
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
     ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
                                        "(e.g. 'implicit n1,neural'); the reference always runs")
@@ -35,6 +40,26 @@ def main(argv=None) -> int:
     from pica_ti.export import atomic_write_json
 
     result = {}
+    if args.only == "newton":
+        from pica_ti.bench_newton import newton_import_error
+
+        why = newton_import_error()
+        if why is not None:
+            print(f"the Newton benchmark needs the 'newton' package (the 'bench' extra: pip install -e .[bench]); "
+                  f"importing it failed: {why}", file=sys.stderr)
+            return 3
+        from pica_ti.bench_newton import run_newton_benchmark
+
+        sizes = args.sizes.split(",") if args.sizes else None
+        result["newton"] = run_newton_benchmark(quick=args.quick, sizes=sizes)
+        atomic_write_json(args.out, result)
+        rows = [{k: (" / ".join(f"{x:.2f}" for x in v) if isinstance(v, list) else v) for k, v in r.items()}
+                for r in result["newton"]["rows"]]  # [mean, max] pairs as "mean / max"
+        print(table(rows, ["size", "vertices", "setting", "ms_per_frame", "fps", "self_step_err_mm",
+                           "self_rollout_err_05s_mm", "ref_step_err_mm", "ref_rollout_err_05s_mm",
+                           "ref_rollout_err_1s_mm", "stretch_max", "any_nan"]))
+        print(f"-> {args.out}")
+        return 0
     if args.only in (None, "cloth"):
         from pica_ti.bench_cloth import run_cloth_benchmark
 
@@ -44,7 +69,7 @@ def main(argv=None) -> int:
         atomic_write_json(args.out, result)  # keep what is done if the splat part is interrupted
         print(table(result["cloth"]["rows"], ["size", "vertices", "setting", "ms_per_frame", "fps",
                                               "step_err_mean_mm", "step_err_max_mm", "rollout_err_mean_mm",
-                                              "rollout_err_max_mm", "penetration_fraction_max"]))
+                                              "rollout_err_max_mm", "penetration_fraction_max", "stretch_max"]))
     if args.only in (None, "splat"):
         try:
             from pica_ti.bench_splat import run_splat_benchmark

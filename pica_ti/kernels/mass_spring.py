@@ -45,22 +45,60 @@ def _check_dt(name: str, dt) -> float:
 
 
 class _BodyContacts:
-    """Per-garment body collider over the garment's body proxy faces."""
+    """Per-garment body collider over the garment's body proxy faces.
+
+    The proxy (``ClothModel.body_proxy``, chosen before the run from the skinned garment) is
+    a guess of where the cloth can touch the body. Cloth driven far from its skinned place
+    (a spinning dress's hem swinging onto the shins) can reach faces outside it, which the
+    collider would not see at all: so at the start of every step the body vertices outside
+    the proxy that lie within ``radius + PROXY_GUARD`` of the cloth have their faces added
+    and the collider is rebuilt (``grown`` counts the rebuilds). An empty proxy means no
+    body contact at all and never grows."""
+
+    #: m beyond the contact radius at which uncovered body parts are added to the proxy
+    PROXY_GUARD = 0.10
 
     def __init__(self, model: ClothModel, body_faces: np.ndarray, num_body_vertices: int):
         self.all_faces = np.asarray(body_faces).reshape(-1, 3)
-        faces = self.all_faces
-        if model.body_proxy is not None:
-            faces = faces[model.body_proxy]
+        self.num_body_vertices = num_body_vertices
+        self.grown = 0
+        self.in_proxy = None  # None: every face (nothing to grow)
+        if model.body_proxy is not None and len(model.body_proxy) < len(self.all_faces):
+            self.in_proxy = np.zeros(len(self.all_faces), bool)
+            self.in_proxy[np.asarray(model.body_proxy, np.int64)] = True
+        self._build()
+
+    def _build(self) -> None:
+        faces = self.all_faces if self.in_proxy is None else self.all_faces[self.in_proxy]
         self.faces = faces
         self.collider = None
         if len(faces):  # no body within reach: no collider is allocated at all
             from .collision import BodyCollider
 
-            self.collider = BodyCollider(faces, num_body_vertices)
+            self.collider = BodyCollider(faces, self.num_body_vertices)
+
+    def _grow(self, x: np.ndarray, body: np.ndarray, radius: float) -> None:
+        """Add the faces of uncovered body vertices near the cloth x (N,3) to the proxy."""
+        if self.in_proxy is None or not self.in_proxy.any():
+            return
+        covered = np.zeros(len(body), bool)
+        covered[self.all_faces[self.in_proxy].ravel()] = True
+        out = np.flatnonzero(~covered)
+        if not len(out):
+            return
+        from scipy.spatial import cKDTree
+
+        d, _ = cKDTree(x).query(body[out], distance_upper_bound=radius + self.PROXY_GUARD)
+        near = np.zeros(len(body), bool)
+        near[out[np.isfinite(d)]] = True
+        add = near[self.all_faces].any(1) & ~self.in_proxy
+        if add.any():
+            self.in_proxy |= add
+            self.grown += 1
+            self._build()
 
     def contacts(self, x: np.ndarray, body_now: np.ndarray, body_next: np.ndarray, s: ContactSettings,
-                 free: np.ndarray, track: bool = True) -> ContactSet:
+                 free: np.ndarray, track: bool = True, grow: bool = True) -> ContactSet:
         """Contacts of points x (N,3) for a step that moves the body from ``body_now`` to
         ``body_next`` (V,3).
 
@@ -70,9 +108,12 @@ class _BodyContacts:
         pushes the cloth along with it instead of passing through it between two frames
         (HOOD's supplement reports the same: correspondences from time t).
         track=False: nearest points on ``body_next`` itself (for a solution at the end of
-        the step)."""
+        the step). grow (with track): first extend the proxy where the cloth nears
+        uncovered body parts (see the class docstring)."""
         from .. import mesh_ops
 
+        if track and grow:
+            self._grow(x, body_now, s.radius)
         if self.collider is None:
             return ContactSet.empty(len(x))
         self.collider.update(body_now if track else body_next)
@@ -368,7 +409,7 @@ class SymplecticEulerStepper(Stepper):
             b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
             b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
             if cset is None or k % self.query_every == 0:
-                cset = contacts.contacts(x, b0, b1, s, free)
+                cset = contacts.contacts(x, b0, b1, s, free, grow=k == 0)  # grow once a frame
                 frame_motion = cset.motion
             else:
                 cset.point = cset.point + frame_motion  # planes ride with the body

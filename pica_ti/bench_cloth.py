@@ -29,9 +29,11 @@ SETTINGS = {
     "implicit n8 cg128 (default)": ("classical", dict()),
     "implicit direct n8": ("classical", dict(linear_solver="direct")),
     "explicit auto": ("explicit", dict()),
-    "neural (GNN, committed checkpoint)": ("neural", dict()),
-    "neural raw (no projection, no strain limit)": ("neural", dict(project_collisions=False, strain_limit=None)),
-    "neural+n1 (GNN guess, then implicit n1 cg30)": ("neural", dict(refine=1, refine_cg=32)),
+    "neural (GNN + coarse step, the stepper's default)": ("neural", dict()),
+    "neural without the coarse step": ("neural", dict(coarse=0)),
+    "neural raw (no projection, no strain limit, no coarse step)": ("neural", dict(project_collisions=False,
+                                                                               strain_limit=None, coarse=0)),
+    "neural+n1 (GNN guess, then implicit n1 cg30)": ("neural", dict(refine=1, refine_cg=32, coarse=0)),
 }
 
 

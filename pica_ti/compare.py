@@ -30,13 +30,16 @@ METHODS = {
     "classical": ("classical", {}),
     "classical-n3": ("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64)),
     "classical-n1": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
-    "neural": ("neural", {}),
-    "neural-raw": ("neural", dict(project_collisions=False, strain_limit=None)),
-    "neural+n1": ("neural", dict(refine=1, refine_cg=32)),  # the same solver work as classical-n1
+    # the network with its safeguards; the stepper's default adds the coarse step (neural+c128)
+    "neural": ("neural", dict(coarse=0)),
+    "neural-raw": ("neural", dict(project_collisions=False, strain_limit=None, coarse=0)),
+    "neural+n1": ("neural", dict(refine=1, refine_cg=32, coarse=0)),  # the same solver work as classical-n1
+    "neural+c128": ("neural", dict(coarse=128)),  # plus one Galerkin step over 128 clusters
+    "neural+c128+n1": ("neural", dict(coarse=128, refine=1, refine_cg=32)),
     "skinned": ("skinned", {}),
 }
 DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n1", "neural", "neural-raw", "neural+n1",
-                   "skinned")
+                   "neural+c128", "neural+c128+n1", "skinned")
 
 
 def make_method(name: str, substeps, checkpoint=None):

@@ -179,3 +179,41 @@ def test_short_training_lowers_the_loss(tmp_path):
         tr.train_iteration()
     after = tr.mean_loss(train_pool)
     assert after < before - 0.3 * abs(before), (before, after)
+
+
+@pytest.mark.parametrize("opts,message", [(dict(coarse=-1), "coarse must be an integer >= 0"),
+                                          (dict(coarse=True), "coarse must be an integer >= 0"),
+                                          (dict(coarse=8, coarse_iters=1.5), "coarse_iters must be an integer >= 0")])
+def test_bad_coarse_settings_are_named(opts, message):
+    from pica_ti.nn.stepper import NeuralStepper
+
+    with pytest.raises(PicaError, match=message):
+        NeuralStepper(**opts)
+
+
+def test_coarse_correction_lowers_the_network_step_energy(tiny_setup):
+    """With the coarse step on, the neural step's energy (frictionless, the network's own
+    objective) is lower than the network's alone from the same state."""
+    from pica_ti.cloth import ClothState
+    from pica_ti.nn.stepper import NeuralStepper
+
+    model, frames = tiny_setup
+    x0 = model.skinned(frames[0].transforms)
+    s0 = ClothState(x0, np.zeros_like(x0))
+    plain = NeuralStepper(strain_limit=None, project_collisions=False, coarse=0)
+    fixed = NeuralStepper(strain_limit=None, project_collisions=False, coarse=16)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x_plain = plain.step(model, s0, frames[0], frames[1], 1 / 30).x
+        x_fixed = fixed.step(model, s0, frames[0], frames[1], 1 / 30).x
+    cache = fixed.cache_for(model, frames[0])
+    assert cache.clusters is not None and cache.clusters.max() == 15
+    from pica_ti.nn.stepper import step_problem
+
+    pin = model.skinned(frames[1].transforms)
+    prob = step_problem(model, cache, x0, np.zeros_like(x0), frames[0].vertices, frames[1].vertices, x0, pin,
+                        1 / 30, fixed.contact)
+    K = cache.kernels
+    K.set_inputs(prob.inputs)
+    assert K.energy(x_fixed) < K.energy(x_plain)
+    assert not np.allclose(x_fixed, x_plain)

@@ -5,8 +5,9 @@
     energy gap (share of the solver's energy decrease the network leaves undone);
 (b) 60-frame rollouts on the default scene and every hard scene: no NaN and bounded speed
     everywhere; penetration and stretch within the limits the classical solver meets
-    (tests/test_hard_cases.py) on the scenes where the network meets them, and a strict
-    expected failure, with the measured figure, on the six where it does not.
+    (tests/test_hard_cases.py) on the scenes where the neural stepper (network, safeguards
+    and coarse step: its defaults) meets them, and a strict expected failure, with the
+    measured figure, on the three where it does not.
 
 The bounds are the measured figures of the committed checkpoint with a margin (README,
 "Neural stepper"); they are looser than the issue's targets where the network misses them.
@@ -20,9 +21,10 @@ from pica_ti.compare import make_method, one_step_errors, setup_scene
 from pica_ti.scene import SCENE_DIR, load_scene
 from pica_ti.simulate import run_scene
 
-# measured with the committed checkpoint on 4 states each (README, "Neural stepper"): run
-# 8.2 / 55 mm and gap 0.22, jump 4.7 / 32 mm and gap 0.44. The issue's target (3 mm, 0.05)
-# is not met; these bounds hold the checkpoint to what it does, with a margin.
+# measured with the committed checkpoint (the network alone, method "neural") on 4 states each
+# (README, "Neural stepper"): run 8.7 / 61 mm and gap 0.25, jump 5.1 / 26 mm and gap 0.42.
+# The issue's target (3 mm, 0.05) is not met; these bounds hold the checkpoint to what it
+# does, with a margin.
 STEP_ERR_MEAN_MM = 12.0
 STEP_ERR_MAX_MM = 80.0
 ENERGY_GAP = 0.7  # the inertial guess x_t + dt v_t has gap 1 by definition
@@ -37,7 +39,8 @@ def held_out():
         frames = 14
         setup = setup_scene(sc, frames)
         ref_roll = run_scene(sc, frames=frames, progress=False)
-        methods = {name: make_method(name, 1) for name in ("reference", "neural", "classical-n1", "skinned")}
+        methods = {name: make_method(name, 1) for name in ("reference", "neural", "neural+c128", "classical-n1",
+                                                           "skinned")}
         out[motion] = one_step_errors(setup, ref_roll.garments, methods, states=4)
     return out
 
@@ -55,18 +58,25 @@ def test_neural_step_matches_the_classical_step_on_unseen_motions(held_out, moti
     assert nn["energy_gap"] < 0.5 * lbs["energy_gap"]
 
 
+@pytest.mark.parametrize("motion", ["run", "jump"])
+def test_coarse_correction_removes_part_of_the_network_error(held_out, motion):
+    """One Galerkin step over 128 clusters after the network (measured: run 8.7 -> 5.7 mm,
+    gap 0.25 -> 0.12; jump 5.1 -> 3.7 mm, gap 0.42 -> 0.27)."""
+    nn, c = held_out[motion]["neural"], held_out[motion]["neural+c128"]
+    assert c["step_err_mean_mm"] < 0.85 * nn["step_err_mean_mm"]
+    assert c["energy_gap"] < 0.8 * nn["energy_gap"]
+
+
 ROLLOUT_SCENES = [SCENE_DIR / "default.yaml"] + sorted((SCENE_DIR / "hard").glob("*.yaml"))
 
-#: hard scenes where the committed network misses the limits over 60 frames, with what was
-#: measured (penetration fraction max, stretch max); strict, so a better checkpoint that
+#: hard scenes where the neural stepper (committed network + its coarse step, the default)
+#: misses the limits over 60 frames, with what was measured (penetration fraction max,
+#: stretch max); strict, so a better checkpoint that
 #: passes one makes this list fail until it is updated. README "Neural stepper" has the table.
 MISSES = {
-    "heavy_fabric": "stretch 1.62",
-    "inside_5mm": "stretch 2.15",
-    "jump_3g": "penetration 5.2%, stretch 3.24",
-    "needles": "stretch 10.6 (needle edges)",
-    "soft_10x": "stretch 2.03",
-    "spin_3rps": "penetration 4.3%, stretch 8.31",
+    "inside_5mm": "stretch 1.57",
+    "jump_3g": "penetration 3.2%, stretch 1.80",
+    "spin_3rps": "penetration 12.1%, stretch 4.54",
 }
 
 

@@ -32,6 +32,7 @@ from ..energy import StepInputs, material_params
 from ..errors import PicaError
 from .. import mesh_ops
 from . import features as F
+from .coarse import cluster_labels, coarse_correction
 from .gnn import ClothGNN
 from .graph import build_graph
 
@@ -69,6 +70,7 @@ class GarmentCache:
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
         self.first = True
+        self.clusters = None  # coarse-correction clusters, built on first use
 
 
 def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
@@ -151,13 +153,15 @@ class NeuralStepper(Stepper):
     position-level safeguards of the module docstring; threads: torch threads (None: unchanged);
     refine: 0 (pure network) or k > 0: the network's answer is the starting guess of k Newton
     iterations of the classical solver (one contact pass, CG capped at ``refine_cg``: the
-    work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both."""
+    work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both;
+    coarse: clusters of the Galerkin correction applied to the network's answer (0: off;
+    see :mod:`pica_ti.nn.coarse`), coarse_iters: its Newton steps."""
 
     name = "neural"
 
     def __init__(self, checkpoint: str | Path | None = None, substeps: int | str = "auto",
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
-                 refine_cg: int = 30, strain_limit: float | None = 1.25):
+                 refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1):
         from ..kernels.mass_spring import ContactSettings, ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
@@ -170,6 +174,10 @@ class NeuralStepper(Stepper):
         if strain_limit is not None and not (isinstance(strain_limit, (int, float)) and strain_limit > 1.0):
             raise PicaError(f"stepper 'neural': strain_limit must be a number > 1 or None, got {strain_limit!r}")
         self.strain_limit = strain_limit
+        for k, v in (("coarse", coarse), ("coarse_iters", coarse_iters)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise PicaError(f"stepper 'neural': {k} must be an integer >= 0, got {v!r}")
+        self.coarse, self.coarse_iters = coarse, coarse_iters
         if threads is not None:
             torch.set_num_threads(threads)
         self._cache: dict[int, GarmentCache] = {}
@@ -242,6 +250,12 @@ class NeuralStepper(Stepper):
             a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask)
         x_new = prob.x_pred + F.VEL_SCALE * a.double().numpy()
         x_new[model.pinned] = pin[model.pinned]
+        if self.coarse:
+            if cache.clusters is None:
+                cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, self.coarse)
+            # frictionless, as the network is stepped: friction lagged from the network's answer
+            # (which may sit inside the body) glued the jump's skirt (held-out error 5.1 -> 6.7 mm)
+            x_new = coarse_correction(cache.kernels, model, prob.inputs, x_new, cache.clusters, self.coarse_iters)
         if self.strain_limit:
             x_new = limit_strain(x_new, model.edges, model.rest_lengths, ~model.pinned, self.strain_limit)
         if self.project:

@@ -1,0 +1,122 @@
+"""The coarse-space correction (pica_ti/nn/coarse.py) against independent answers: the
+Galerkin matrix against Hessian-vector products of the Taichi kernels, a one-cluster step
+against the closed-form minimiser of a free fall, and energy descent with contacts."""
+import os
+
+os.environ.setdefault("PICA_TI_PRECISION", "f64")
+
+import numpy as np
+import pytest
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+from pica_ti import mesh_ops, runtime
+from pica_ti.cloth import ClothModel
+from pica_ti.energy import GRAVITY, ContactSet, StepInputs
+from pica_ti.garment import Material
+from pica_ti.kernels.energy import ClothKernels
+from pica_ti.nn.coarse import _galerkin, cluster_labels, coarse_correction
+
+F64 = runtime.ensure().precision == "f64"
+
+
+def wavy(n=9, size=0.3):
+    u = np.linspace(0, size, n)
+    A, B = np.meshgrid(u, u, indexing="ij")
+    v = np.stack([A.ravel(), 1.0 - B.ravel(), 0.01 * np.sin(9 * A.ravel()) * np.cos(7 * B.ravel())], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    f = []
+    for i in range(n - 1):
+        for j in range(n - 1):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i, j + 1], idx[i + 1, j + 1]
+            f += [[a, b, c], [b, d, c]]
+    return v, np.array(f)
+
+
+MAT = Material(density=0.2, stretch=60.0, shear=10.0, bending=2e-5, damping=0.01, friction=0.0)
+
+
+def case(pins=(0, 1, 2), seed=0, contacts=True):
+    v, f = wavy()
+    m = ClothModel.from_mesh("sheet", v, f, list(pins), material=MAT)
+    n = m.num_vertices
+    rng = np.random.default_rng(seed)
+    x = v + rng.normal(scale=0.004, size=(n, 3))
+    if contacts:
+        normal = np.tile([0.0, 0.0, 1.0], (n, 1))
+        point = x - normal * rng.uniform(0.0, 0.005, size=(n, 1))  # 0-5 mm, inside eps = 4 mm for some
+        cs = ContactSet(point, normal, rng.random(n) < 0.5, np.zeros(n), np.zeros((n, 3)))
+    else:
+        cs = ContactSet.empty(n)
+    inputs = StepInputs(v, rng.normal(scale=0.1, size=(n, 3)), 1 / 30, v, cs, kappa=2e4, eps=0.004,
+                        damping=MAT.damping)
+    return m, ClothKernels(m), inputs, x
+
+
+def test_cluster_labels_are_connected_patches_covering_every_free_vertex():
+    v, f = wavy()
+    pinned = np.zeros(len(v), bool)
+    pinned[:9] = True
+    lab = cluster_labels(v, f, pinned, 7)
+    assert (lab[pinned] == -1).all()
+    assert set(lab[~pinned].tolist()) == set(range(7))
+    e = mesh_ops.unique_edges(f)
+    for c in range(7):
+        idx = np.flatnonzero(lab == c)
+        inside = np.isin(e, idx).all(1)
+        sub = e[inside]
+        remap = {int(k): i for i, k in enumerate(idx)}
+        r = np.array([[remap[int(a)], remap[int(b)]] for a, b in sub]).reshape(-1, 2)
+        A = csr_matrix((np.ones(len(r)), (r[:, 0], r[:, 1])), shape=(len(idx), len(idx)))
+        assert connected_components(A, directed=False)[0] == 1, f"cluster {c} is not connected"
+    assert (cluster_labels(v, f, pinned, 1)[~pinned] == 0).all()
+
+
+@pytest.mark.skipif(not F64, reason="exact comparison needs f64")
+def test_galerkin_matrix_matches_hessian_vector_products():
+    m, K, inputs, x = case()
+    K.set_inputs(inputs)
+    K.set_x(x)
+    K._hessian()
+    lab = cluster_labels(m.rest, m.faces, m.pinned, 6)
+    C, n = 6, m.num_vertices
+    Hc = _galerkin(K, m, lab, C)
+    # independent: P^T (H P) with H P column by column from the matrix-free kernel
+    ref = np.zeros((3 * C, 3 * C))
+    for c in range(C):
+        for k in range(3):
+            p = np.zeros((n, 3))
+            p[lab == c, k] = 1.0
+            y = K.hessian_matvec(p)
+            for c2 in range(C):
+                ref[3 * c2:3 * c2 + 3, 3 * c + k] = y[lab == c2].sum(0)
+    np.testing.assert_allclose(Hc, ref, rtol=1e-10, atol=1e-8 * np.abs(ref).max())
+    assert np.abs(Hc - Hc.T).max() <= 1e-9 * np.abs(Hc).max()
+
+
+@pytest.mark.skipif(not F64, reason="exact comparison needs f64")
+def test_one_cluster_step_lands_on_the_free_fall_minimiser():
+    """No pins, no contacts, start at the inertial guess of a sheet at rest shape: springs and
+    hinges are at rest under any translation, so the minimiser is x~ - g dt^2 y, a rigid
+    translation that one Newton step in the translation space reaches exactly."""
+    m, K, _, _ = case(pins=(), contacts=False)
+    # a rest-shaped start: the inertial guess is the rest mesh moved by dt * v (v uniform)
+    v = np.tile([0.3, -0.2, 0.1], (m.num_vertices, 1))
+    inputs = StepInputs(m.rest, v, 1 / 30, m.rest, ContactSet.empty(m.num_vertices), damping=MAT.damping)
+    x0 = inputs.x_tilde
+    lab = cluster_labels(m.rest, m.faces, m.pinned, 1)
+    x = coarse_correction(K, m, inputs, x0, lab)
+    expect = x0 - np.array([0.0, GRAVITY, 0.0]) * inputs.dt ** 2
+    np.testing.assert_allclose(x, expect, atol=1e-12)
+
+
+def test_coarse_correction_lowers_the_energy_and_keeps_pins():
+    for seed in range(3):
+        m, K, inputs, x = case(seed=seed)
+        lab = cluster_labels(m.rest, m.faces, m.pinned, 8)
+        K.set_inputs(inputs)
+        E0 = K.energy(x)
+        y = coarse_correction(K, m, inputs, x, lab, iterations=2)
+        K.set_inputs(inputs)
+        assert K.energy(y) < E0
+        np.testing.assert_array_equal(y[m.pinned], x[m.pinned])

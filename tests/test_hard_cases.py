@@ -1,5 +1,6 @@
 """Every hard-case scene under scenes/hard/ with the classical (implicit) stepper: no NaN or
-Inf, max speed under 20 m/s, under 1% of cloth vertices inside the body, stretch under 1.5."""
+Inf, max speed under 20 m/s, under 1% of cloth vertices inside the body, stretch under 1.5.
+One second each (the 15 fps case: its 23 frames), the spin its full 1.5 s."""
 import math
 import os
 
@@ -19,7 +20,11 @@ FRAMES = 30  # one second at 30 fps (the 15 fps case: two seconds)
 @pytest.mark.parametrize("path", HARD, ids=lambda p: p.stem)
 def test_hard_case_stays_stable(path):
     scene = load_scene(path)
-    res = run_scene(scene, "classical", min(FRAMES, scene.frames), progress=False)
+    # the spin runs its full 1.5 s: after 1.3 s the hem swings onto the shins, far outside
+    # the body proxy chosen from the skinned dress (before the proxy grew, 0.5% of the dress
+    # ended up inside the legs and stretch reached 1.75)
+    frames = scene.frames if path.stem == "spin_3rps" else min(FRAMES, scene.frames)
+    res = run_scene(scene, "classical", frames, progress=False)
     m = res.metrics
     assert m["garments"], "a hard case has a garment"
     assert not m["any_nan"]
@@ -45,14 +50,3 @@ def test_hard_scenes_cover_the_issue_list():
     s = load_scene(SCENE_DIR / "hard" / "dt_15.yaml")
     assert s.fps == 15
 
-
-def test_spin_3rps_stays_stable_over_its_full_length():
-    """The 3 rev/s spin over all its 1.5 s: the hem swings onto the shins after 1.3 s, far
-    outside the body proxy chosen from the skinned dress (before the proxy grew, 0.5% of the
-    dress ended up inside the legs and stretch reached 1.75)."""
-    scene = load_scene(SCENE_DIR / "hard" / "spin_3rps.yaml")
-    assert scene.frames == 45
-    m = run_scene(scene, "classical", scene.frames, progress=False).metrics
-    assert not m["any_nan"] and m["max_speed"] < 20.0
-    assert m["penetration_fraction_max"] < 0.01
-    assert m["stretch_max"] < 1.5

@@ -71,6 +71,10 @@ class _BodyContacts:
     def _build(self) -> None:
         faces = self.all_faces if self.in_proxy is None else self.all_faces[self.in_proxy]
         self.faces = faces
+        # body vertices no proxy face touches: the only candidates for growing it
+        covered = np.zeros(self.num_body_vertices, bool)
+        covered[faces.ravel()] = True
+        self.uncovered = np.flatnonzero(~covered)
         self.collider = None
         if len(faces):  # no body within reach: no collider is allocated at all
             from .collision import BodyCollider
@@ -79,12 +83,8 @@ class _BodyContacts:
 
     def _grow(self, x: np.ndarray, body: np.ndarray, radius: float) -> None:
         """Add the faces of uncovered body vertices near the cloth x (N,3) to the proxy."""
-        if self.in_proxy is None or not self.in_proxy.any():
-            return
-        covered = np.zeros(len(body), bool)
-        covered[self.all_faces[self.in_proxy].ravel()] = True
-        out = np.flatnonzero(~covered)
-        if not len(out):
+        out = self.uncovered
+        if self.in_proxy is None or not self.in_proxy.any() or not len(out):
             return
         from scipy.spatial import cKDTree
 

@@ -30,16 +30,23 @@ METHODS = {
     "classical": ("classical", {}),
     "classical-n3": ("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64)),
     "classical-n1": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
-    # the network with its safeguards; the stepper's default adds the coarse step (neural+c128)
+    # no Newton: per contact pass a two-grid cycle (Galerkin step over 128 clusters, Jacobi
+    # smoothing: 1 step in the first pass, 3 in the second, Galerkin step); the same cycle as
+    # the neural stepper's, from the inertial guess instead of the network's answer
+    "classical-2grid": ("classical", dict(solver="twogrid", clusters=128, smooth=3)),
+    # the network with its safeguards; the stepper's default adds the two-grid cycle (neural+cycle)
     "neural": ("neural", dict(coarse=0)),
     "neural-raw": ("neural", dict(project_collisions=False, strain_limit=None, coarse=0)),
     "neural+n1": ("neural", dict(refine=1, refine_cg=32, coarse=0)),  # the same solver work as classical-n1
-    "neural+c128": ("neural", dict(coarse=128)),  # plus one Galerkin step over 128 clusters
-    "neural+c128+n1": ("neural", dict(coarse=128, refine=1, refine_cg=32)),
+    "neural+c128": ("neural", dict(coarse=128, smooth=0)),  # plus one frictionless Galerkin step (128 clusters)
+    "neural+c128+n1": ("neural", dict(coarse=128, smooth=0, refine=1, refine_cg=32)),
+    # the stepper's default: a two-grid cycle with friction after the network (Galerkin step,
+    # 3 Jacobi smoothing steps, Galerkin step)
+    "neural+cycle": ("neural", dict(coarse=128, smooth=3)),
     "skinned": ("skinned", {}),
 }
-DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n1", "neural", "neural-raw", "neural+n1",
-                   "neural+c128", "neural+c128+n1", "skinned")
+DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n1", "classical-2grid", "neural",
+                   "neural-raw", "neural+n1", "neural+c128", "neural+c128+n1", "neural+cycle", "skinned")
 
 
 def make_method(name: str, substeps, checkpoint=None):

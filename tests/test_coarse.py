@@ -1,6 +1,8 @@
-"""The coarse-space correction (pica_ti/nn/coarse.py) against independent answers: the
+"""The coarse-space correction (pica_ti/coarse.py) against independent answers: the
 Galerkin matrix against Hessian-vector products of the Taichi kernels, a one-cluster step
-against the closed-form minimiser of a free fall, and energy descent with contacts."""
+against the closed-form minimiser of a free fall, energy descent with contacts, the
+Jacobi smoother against a converged minimum, and the training gradient through the coarse
+step (envelope theorem) against finite differences."""
 import os
 
 os.environ.setdefault("PICA_TI_PRECISION", "f64")
@@ -15,7 +17,7 @@ from pica_ti.cloth import ClothModel
 from pica_ti.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.garment import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.nn.coarse import _galerkin, cluster_labels, coarse_correction
+from pica_ti.coarse import _galerkin, cluster_labels, coarse_correction, jacobi_smooth
 
 F64 = runtime.ensure().precision == "f64"
 
@@ -120,3 +122,54 @@ def test_coarse_correction_lowers_the_energy_and_keeps_pins():
         K.set_inputs(inputs)
         assert K.energy(y) < E0
         np.testing.assert_array_equal(y[m.pinned], x[m.pinned])
+
+
+def test_jacobi_smoothing_descends_towards_the_minimum_and_keeps_pins():
+    """Each smoothing step lowers the energy; ten steps leave less of the distance to the
+    minimum (Newton run to convergence, an independent solver path) than one."""
+    for seed in range(2):
+        m, K, inputs, x = case(seed=seed)
+        K.set_inputs(inputs)
+        # the minimum: many coarse steps over every vertex (one cluster per vertex is the full
+        # Newton step on the PSD Hessian) until the energy stops changing
+        lab_all = cluster_labels(m.rest, m.faces, m.pinned, m.num_vertices)
+        x_star = coarse_correction(K, m, inputs, x, lab_all, iterations=40)
+        E_star = K.energy(x_star)
+        E = [K.energy(x)]
+        y = x
+        for _ in range(10):
+            y = jacobi_smooth(K, inputs, y, 1)
+            E.append(K.energy(y))
+        assert all(b < a for a, b in zip(E, E[1:])), E
+        assert E[10] - E_star < 0.5 * (E[1] - E_star)
+        assert E_star <= E[10]
+        np.testing.assert_array_equal(y[m.pinned], x[m.pinned])
+        np.testing.assert_allclose(jacobi_smooth(K, inputs, x, 10), y, atol=1e-12)
+
+
+@pytest.mark.skipif(not F64, reason="finite differences need f64")
+def test_gradient_through_a_converged_coarse_step_is_the_energy_gradient_after_it():
+    """f(x) = E(x + delta(x)), delta the coarse minimiser: df/dx = dE/dx at x + delta(x), since
+    the energy's gradient there is orthogonal to the coarse space (the training loss through
+    the correction relies on it, pica_ti/nn/train.py)."""
+    m, K, inputs, x = case(seed=4)
+    lab = cluster_labels(m.rest, m.faces, m.pinned, 5)
+
+    def f(y):
+        yc = coarse_correction(K, m, inputs, y, lab, iterations=30)
+        K.set_inputs(inputs)
+        return K.energy(yc), yc
+
+    _, xc = f(x)
+    K.set_inputs(inputs)
+    g = K.gradient(xc, free_only=True)
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        u = rng.normal(size=x.shape)
+        u[m.pinned] = 0.0
+        h = 1e-6
+        fd = (f(x + h * u)[0] - f(x - h * u)[0]) / (2 * h)
+        np.testing.assert_allclose(fd, float(np.sum(g * u)), rtol=1e-5)
+        # and it is not the gradient at x itself (the test would pass trivially otherwise)
+        K.set_inputs(inputs)
+        assert abs(float(np.sum(K.gradient(x, free_only=True) * u)) - fd) > 1e-2 * abs(fd)

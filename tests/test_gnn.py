@@ -181,9 +181,54 @@ def test_short_training_lowers_the_loss(tmp_path):
     assert after < before - 0.3 * abs(before), (before, after)
 
 
+def test_cycle_loss_fine_tuning_from_a_checkpoint_needs_less_correction(tmp_path):
+    """Fine-tuning with loss "cycle": --init loads the weights exactly, and a short run
+    shrinks how far the two-grid correction moves the network's answer on fixed states
+    (measured here independently of the trainer's loss); bad settings are named."""
+    import torch as T
+
+    from pica_ti.nn.stepper import correct
+    from pica_ti.nn.train import TrainConfig, Trainer, build_pool, export_weights
+
+    base = dict(seed=3, iterations=40, latent=16, steps=2, levels=2, sequences=1, frames=8, templates=("skirt",),
+                edge_lengths=(0.06,), motions=("walk",), val_sequences=0, max_rollout=1, collision_w0=1.0,
+                lr=1e-3, lr_final=1e-3)
+    pool, _ = build_pool(TrainConfig(**base), tmp_path / "pool", progress=False)
+    src = Trainer(TrainConfig(**base), pool, [])
+    export_weights(src, tmp_path / "init.pt")
+    cfg = TrainConfig(**base, init=str(tmp_path / "init.pt"), loss="cycle", correct_clusters=8, correct_smooth=2)
+    tuned = Trainer(cfg, pool, [])
+    for k, v in src.net.state_dict().items():
+        T.testing.assert_close(tuned.net.state_dict()[k], v.float())
+    seq = pool[0]
+    cache = tuned.cache(seq)
+    w = cache.masses * ~seq.model.pinned
+
+    def correction_mm2():
+        out = []
+        with T.no_grad():
+            for t in (2, 4, 6):
+                x, _, prob = tuned.net_step(seq, cache, seq.x[t], seq.v[t], t)
+                x = x.numpy()
+                x1 = correct(seq.model, cache, prob.inputs, x, 8, 1, 2)
+                out.append((w * ((x - x1) ** 2).sum(1)).sum() / w.sum() * 1e6)
+        return float(np.mean(out))
+
+    before = correction_mm2()
+    for _ in range(cfg.iterations):
+        assert np.isfinite(tuned.train_iteration()["loss"])
+    after = correction_mm2()
+    assert after < 0.7 * before, (before, after)
+    with pytest.raises(PicaError, match="--init checkpoint"):
+        Trainer(TrainConfig(**dict(base, latent=8), init=str(tmp_path / "init.pt")), pool, [])
+    with pytest.raises(PicaError, match="loss must be 'energy' or 'cycle'"):
+        Trainer(TrainConfig(**base, loss="l2"), pool, [])
+
+
 @pytest.mark.parametrize("opts,message", [(dict(coarse=-1), "coarse must be an integer >= 0"),
                                           (dict(coarse=True), "coarse must be an integer >= 0"),
-                                          (dict(coarse=8, coarse_iters=1.5), "coarse_iters must be an integer >= 0")])
+                                          (dict(coarse=8, coarse_iters=1.5), "coarse_iters must be an integer >= 0"),
+                                          (dict(smooth=-2), "smooth must be an integer >= 0")])
 def test_bad_coarse_settings_are_named(opts, message):
     from pica_ti.nn.stepper import NeuralStepper
 

@@ -6,8 +6,8 @@
 (b) 60-frame rollouts on the default scene and every hard scene: no NaN and bounded speed
     everywhere; penetration and stretch within the limits the classical solver meets
     (tests/test_hard_cases.py) on the scenes where the neural stepper (network, safeguards
-    and coarse step: its defaults) meets them, and a strict expected failure, with the
-    measured figure, on the three where it does not.
+    and two-grid cycle: its defaults) meets them, and a strict expected failure, with the
+    measured figure, on the two where it does not.
 
 The bounds are the measured figures of the committed checkpoint with a margin (README,
 "Neural stepper"); they are looser than the issue's targets where the network misses them.
@@ -39,7 +39,7 @@ def held_out():
         frames = 14
         setup = setup_scene(sc, frames)
         ref_roll = run_scene(sc, frames=frames, progress=False)
-        methods = {name: make_method(name, 1) for name in ("reference", "neural", "neural+c128", "classical-n1",
+        methods = {name: make_method(name, 1) for name in ("reference", "neural", "neural+c128", "neural+cycle",
                                                            "skinned")}
         out[motion] = one_step_errors(setup, ref_roll.garments, methods, states=4)
     return out
@@ -67,16 +67,26 @@ def test_coarse_correction_removes_part_of_the_network_error(held_out, motion):
     assert c["energy_gap"] < 0.8 * nn["energy_gap"]
 
 
+@pytest.mark.parametrize("motion", ["run", "jump"])
+def test_two_grid_cycle_after_the_network_brings_it_near_the_target(held_out, motion):
+    """The stepper's default, the network then a two-grid cycle with friction (measured: run
+    3.89 mm and gap 0.047, inside the issue's 5%; jump 2.70 mm, inside its 3 mm, and gap
+    0.111): against one frictionless coarse step (run 5.67 / 0.120, jump 3.66 / 0.266)."""
+    c, cyc = held_out[motion]["neural+c128"], held_out[motion]["neural+cycle"]
+    assert cyc["step_err_mean_mm"] < 0.85 * c["step_err_mean_mm"]
+    assert cyc["energy_gap"] < 0.6 * c["energy_gap"]
+    assert cyc["step_err_mean_mm"] < 5.0 and cyc["energy_gap"] < 0.15
+
+
 ROLLOUT_SCENES = [SCENE_DIR / "default.yaml"] + sorted((SCENE_DIR / "hard").glob("*.yaml"))
 
-#: hard scenes where the neural stepper (committed network + its coarse step, the default)
-#: misses the limits over 60 frames, with what was measured (penetration fraction max,
-#: stretch max); strict, so a better checkpoint that
-#: passes one makes this list fail until it is updated. README "Neural stepper" has the table.
+#: hard scenes where the neural stepper (committed network + its two-grid cycle, the
+#: default) misses the limits over 60 frames, with what was measured (penetration fraction
+#: max, stretch max); strict, so a better stepper that passes one makes this list fail
+#: until it is updated. README "Neural stepper" has the table.
 MISSES = {
-    "inside_5mm": "stretch 1.57",
-    "jump_3g": "penetration 3.2%, stretch 1.80",
-    "spin_3rps": "penetration 12.1%, stretch 4.54",
+    "jump_3g": "penetration 0.51%, stretch 1.61",
+    "spin_3rps": "penetration 2.2%, stretch 3.94",
 }
 
 

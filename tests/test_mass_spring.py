@@ -50,7 +50,9 @@ def run(stepper, m, x0, steps, dt):
     return s
 
 
-@pytest.mark.parametrize("name,opts", [("classical", dict(tol=1e-9)), ("explicit", dict())])
+@pytest.mark.parametrize("name,opts", [("classical", dict(tol=1e-9)), ("explicit", dict()),
+                                       ("classical", dict(solver="twogrid", clusters=4))],
+                         ids=["classical", "explicit", "twogrid"])
 def test_free_fall_matches_the_integrators_closed_form(name, opts):
     v, f, _ = sheet(5)
     m = model(v, f, [])
@@ -146,6 +148,27 @@ def test_explicit_agrees_with_fine_implicit():
     assert np.isfinite(ex).all()
 
 
+def test_twogrid_step_gets_most_of_the_way_to_the_converged_step():
+    """One swing frame: the two-grid solver (no Newton) against Newton converged; it removes
+    most of the inertial guess's error and lowers the energy below the guess's."""
+    m, v = swing()
+    s0 = ClothState(v.copy(), np.zeros_like(v))
+    dt = 1 / 30
+    conv = make_stepper("classical", substeps=1, tol=1e-10, newton_iters=50, cg_iters=2000, cg_tol=1e-9)
+    x_ref = conv.step(m, s0, NOBODY, NOBODY, dt).x
+    K = conv.kernels_for(m, NOBODY)
+    inputs = conv.last_inputs
+    tg = make_stepper("classical", substeps=1, solver="twogrid", clusters=6, smooth=3)
+    x_tg = tg.step(m, s0, NOBODY, NOBODY, dt).x
+    guess = v.copy()  # at rest: the inertial guess is the start
+    K.set_inputs(inputs)
+    e_guess = np.linalg.norm(guess - x_ref, axis=1).mean()
+    e_tg = np.linalg.norm(x_tg - x_ref, axis=1).mean()
+    assert e_tg < 0.25 * e_guess, (e_tg, e_guess)
+    assert K.energy(x_ref) <= K.energy(x_tg) < K.energy(guess)
+    assert np.array_equal(x_tg[m.pinned], v[m.pinned])
+
+
 def test_bad_solver_settings_are_clear():
     v, f, _ = sheet(4)
     m = model(v, f, [])
@@ -165,6 +188,10 @@ def test_bad_solver_settings_are_clear():
         make_stepper("classical", substeps=0)
     with pytest.raises(PicaError, match="substeps"):
         make_stepper("explicit", substeps=-2)
+    with pytest.raises(PicaError, match="solver must be 'newton' or 'twogrid'"):
+        make_stepper("classical", solver="multigrid")
+    with pytest.raises(PicaError, match="clusters must be an integer >= 1"):
+        make_stepper("classical", solver="twogrid", clusters=0)
 
 
 def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():

@@ -34,13 +34,24 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=d.frames, help="frames per rollout")
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--max-rollout", type=int, default=d.max_rollout)
+    ap.add_argument("--lr-final", type=float, default=d.lr_final, help="learning rate at the last iteration")
+    ap.add_argument("--collision-w0", type=float, default=d.collision_w0,
+                    help="initial weight of the collision penalty (1: no ramp, for fine-tuning)")
+    ap.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning)")
+    ap.add_argument("--loss", choices=("energy", "cycle"), default=d.loss,
+                    help="energy: the incremental potential (HOOD); cycle: the length of the two-grid "
+                         "correction's descent from the network's answer")
+    ap.add_argument("--correct-clusters", type=int, default=d.correct_clusters, help="clusters of that correction")
+    ap.add_argument("--correct-smooth", type=int, default=d.correct_smooth, help="its Jacobi smoothing steps")
     ap.add_argument("--threads", type=int, default=None, help="torch threads")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/NAME_state.pt")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     cfg = TrainConfig(seed=a.seed, iterations=a.iterations, minutes=a.minutes, latent=a.latent, steps=a.steps,
-                      levels=a.levels, sequences=a.sequences, frames=a.frames, lr=a.lr, max_rollout=a.max_rollout,
-                      threads=a.threads)
+                      levels=a.levels, sequences=a.sequences, frames=a.frames, lr=a.lr, lr_final=a.lr_final,
+                      collision_w0=a.collision_w0, max_rollout=a.max_rollout, threads=a.threads, init=a.init,
+                      loss=a.loss, correct_clusters=a.correct_clusters,
+                      correct_smooth=a.correct_smooth)
     try:
         tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name)
     except PicaError as exc:

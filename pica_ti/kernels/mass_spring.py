@@ -167,14 +167,21 @@ class ImplicitEulerStepper(Stepper):
     largest vertex update is below tol metres; cg_iters, cg_tol: inner solve limits (relative
     residual); substeps: implicit steps per frame, or "auto" (see :meth:`auto_substeps`);
     linear_solver: "direct" (sparse Cholesky, robust for stiff cloth) or "pcg" (matrix-free).
+    solver: "newton" (the above) or "twogrid": per contact pass, one two-grid cycle, a
+    Galerkin Newton step over ``clusters`` vertex clusters (:mod:`pica_ti.coarse`),
+    block-Jacobi smoothing steps (1 in the first pass, ``smooth`` in the last) and a second
+    Galerkin step: a fixed amount of work with another speed-error trade (the Newton
+    settings are ignored).
     """
 
     name = "classical"
 
     def __init__(self, newton_iters: int = 8, tol: float = 1e-4, cg_iters: int = 128, cg_tol: float = 1e-3,
                  substeps: int | str = "auto", contact: ContactSettings | None = None, contact_passes: int = 2,
-                 first_pass_iters: int | None = 2, linear_solver: str = "pcg"):
-        for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes)):
+                 first_pass_iters: int | None = 2, linear_solver: str = "pcg", solver: str = "newton",
+                 clusters: int = 128, smooth: int = 3):
+        for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes),
+                     ("clusters", clusters), ("smooth", smooth)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
         if not (isinstance(tol, (int, float)) and tol > 0) or not (isinstance(cg_tol, (int, float)) and 0 < cg_tol < 1):
@@ -183,7 +190,11 @@ class ImplicitEulerStepper(Stepper):
             raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
         if linear_solver not in ("direct", "pcg"):
             raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct' or 'pcg', got {linear_solver!r}")
+        if solver not in ("newton", "twogrid"):
+            raise PicaError(f"stepper '{self.name}': solver must be 'newton' or 'twogrid', got {solver!r}")
         self.linear_solver = linear_solver
+        self.solver, self.clusters, self.smooth = solver, clusters, smooth
+        self._labels: dict[int, np.ndarray] = {}
         self.newton_iters, self.tol, self.cg_iters, self.cg_tol = newton_iters, tol, cg_iters, cg_tol
         self.substeps = substeps
         self.contact = contact or ContactSettings()
@@ -271,7 +282,10 @@ class ImplicitEulerStepper(Stepper):
             K.set_inputs(inputs)
             self.last_inputs = inputs  # the energy the final pass minimised (for energy gaps)
             last = p + 1 == self.contact_passes
-            x = self._newton(K, x, rep, self.newton_iters if last else self.first_pass_iters)
+            if self.solver == "twogrid":
+                x = self._twogrid(K, model, inputs, x, rep, self.smooth if last else 1)
+            else:
+                x = self._newton(K, x, rep, self.newton_iters if last else self.first_pass_iters)
             rep.passes = p + 1
             if p + 1 == self.contact_passes:
                 break
@@ -281,6 +295,25 @@ class ImplicitEulerStepper(Stepper):
             if mu == 0 and not fresh.any():
                 break
             cset = new  # its lam is the penalty force at the pass-1 solution
+        return x
+
+    def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
+                 smooth: int) -> np.ndarray:
+        from ..coarse import cluster_labels, coarse_correction, jacobi_smooth
+
+        if id(model) not in self._labels:
+            self._labels[id(model)] = cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
+        x = x.copy()
+        x[model.pinned] = inputs.pin_target[model.pinned]
+        # coarse first: a rigid or smooth motion (a free fall) is then taken exactly, and the
+        # smoother only sees the fine error; a second coarse step removes the smooth error
+        # the smoother's uneven diagonal scaling puts back
+        labels = self._labels[id(model)]
+        x = coarse_correction(K, model, inputs, x, labels)
+        if smooth:
+            x = jacobi_smooth(K, inputs, x, smooth)
+            x = coarse_correction(K, model, inputs, x, labels)
+        rep.energy = K.energy(x)
         return x
 
     def _newton(self, K: ClothKernels, x0: np.ndarray, rep: StepReport, iters: int) -> np.ndarray:

@@ -32,7 +32,7 @@ from ..energy import StepInputs, material_params
 from ..errors import PicaError
 from .. import mesh_ops
 from . import features as F
-from .coarse import cluster_labels, coarse_correction
+from ..coarse import cluster_labels, coarse_correction, jacobi_smooth
 from .gnn import ClothGNN
 from .graph import build_graph
 
@@ -70,7 +70,8 @@ class GarmentCache:
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
         self.first = True
-        self.clusters = None  # coarse-correction clusters, built on first use
+        self.clusters = None  # coarse-correction clusters (N,), built on first use
+        self.cluster_count = 0
 
 
 def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
@@ -155,13 +156,15 @@ class NeuralStepper(Stepper):
     iterations of the classical solver (one contact pass, CG capped at ``refine_cg``: the
     work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both;
     coarse: clusters of the Galerkin correction applied to the network's answer (0: off;
-    see :mod:`pica_ti.nn.coarse`), coarse_iters: its Newton steps."""
+    see :mod:`pica_ti.coarse`), coarse_iters: its Newton steps; smooth: 0 (one frictionless
+    coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`)."""
 
     name = "neural"
 
     def __init__(self, checkpoint: str | Path | None = None, substeps: int | str = "auto",
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
-                 refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1):
+                 refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1,
+                 smooth: int = 3):
         from ..kernels.mass_spring import ContactSettings, ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
@@ -174,10 +177,10 @@ class NeuralStepper(Stepper):
         if strain_limit is not None and not (isinstance(strain_limit, (int, float)) and strain_limit > 1.0):
             raise PicaError(f"stepper 'neural': strain_limit must be a number > 1 or None, got {strain_limit!r}")
         self.strain_limit = strain_limit
-        for k, v in (("coarse", coarse), ("coarse_iters", coarse_iters)):
+        for k, v in (("coarse", coarse), ("coarse_iters", coarse_iters), ("smooth", smooth)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise PicaError(f"stepper 'neural': {k} must be an integer >= 0, got {v!r}")
-        self.coarse, self.coarse_iters = coarse, coarse_iters
+        self.coarse, self.coarse_iters, self.smooth = coarse, coarse_iters, smooth
         if threads is not None:
             torch.set_num_threads(threads)
         self._cache: dict[int, GarmentCache] = {}
@@ -251,16 +254,37 @@ class NeuralStepper(Stepper):
         x_new = prob.x_pred + F.VEL_SCALE * a.double().numpy()
         x_new[model.pinned] = pin[model.pinned]
         if self.coarse:
-            if cache.clusters is None:
-                cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, self.coarse)
-            # frictionless, as the network is stepped: friction lagged from the network's answer
-            # (which may sit inside the body) glued the jump's skirt (held-out error 5.1 -> 6.7 mm)
-            x_new = coarse_correction(cache.kernels, model, prob.inputs, x_new, cache.clusters, self.coarse_iters)
+            x_new = correct(model, cache, prob.inputs, x_new, self.coarse, self.coarse_iters, self.smooth)
         if self.strain_limit:
             x_new = limit_strain(x_new, model.edges, model.rest_lengths, ~model.pinned, self.strain_limit)
         if self.project:
             x_new = project_out(x_new, prob.inputs, 0.5 * self.contact.eps)
         return x_new
+
+
+def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.ndarray, clusters: int,
+            iterations: int = 1, smooth: int = 0) -> np.ndarray:
+    """The correction applied to a network answer ``x`` (N,3) m (stepper and trainer share it).
+
+    smooth = 0: ``iterations`` coarse Galerkin steps over ``clusters`` clusters, frictionless,
+    as the network is stepped (friction lagged from the raw network answer, which may sit
+    inside the body, glued the jump's skirt in this form: held-out error 5.1 -> 6.7 mm).
+    smooth = k > 0: a two-grid cycle on the energy with friction lagged from ``x`` (as the
+    classical solver's second pass lags it from its first): coarse step, k Jacobi smoothing
+    steps, coarse step. Lagging it from after the first coarse step instead was worse on the
+    held-out run (4.26 against 3.89 mm) and the same on jump. Every stage only lowers its
+    energy."""
+    if cache.clusters is None or cache.cluster_count != clusters:
+        cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, clusters)
+        cache.cluster_count = clusters
+    K = cache.kernels
+    if smooth:
+        inputs = friction_inputs(model, inputs, x)
+    x = coarse_correction(K, model, inputs, x, cache.clusters, iterations)
+    if smooth:
+        x = jacobi_smooth(K, inputs, x, smooth)
+        x = coarse_correction(K, model, inputs, x, cache.clusters, iterations)
+    return x
 
 
 def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, free: np.ndarray, limit: float,

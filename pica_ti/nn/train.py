@@ -66,6 +66,14 @@ class TrainConfig:
     checkpoint_every: int = 200
     val_every: int = 200
     threads: int | None = None
+    # fine-tuning: start from this checkpoint's weights (None: random initialisation)
+    init: str | None = None
+    # "energy": the incremental potential at the network's answer (HOOD's loss); "cycle": the
+    # squared length of the energy-descent step that the stepper's two-grid correction
+    # (correct_clusters, correct_smooth) takes from the network's answer (see train_iteration)
+    loss: str = "energy"
+    correct_clusters: int = 128
+    correct_smooth: int = 3
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -185,6 +193,17 @@ class Trainer:
         self.train_pool, self.val_pool = train_pool, val_pool
         self.net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), cfg.latent,
                             cfg.steps, cfg.levels)
+        if cfg.loss not in ("energy", "cycle"):
+            raise PicaError(f"train: loss must be 'energy' or 'cycle', got {cfg.loss!r}")
+        if cfg.init:
+            from .stepper import load_checkpoint
+
+            init, _ = load_checkpoint(cfg.init)
+            if init.config != self.net.config:
+                raise PicaError(f"train: --init checkpoint {cfg.init!r} has network {init.config}, "
+                                f"this run builds {self.net.config}")
+            self.net.load_state_dict(init.state_dict())
+            self.net.train()
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.contact = ContactSettings()
         self.dt = 1.0 / cfg.fps
@@ -263,11 +282,26 @@ class Trainer:
             # weight is capped so one bad state does not swamp the batch (a positive detached
             # weight changes the step size, not the minimiser)
             loss = (E - E0) / max(scale, float(E0 - E.detach()))
+            if self.cfg.loss == "cycle":
+                # the correction descends the energy from the network's answer; the loss is the
+                # mass-weighted mean squared length of that descent (mm^2): zero only where the
+                # answer needs no correction. Unlike the energy, it weighs the soft, smooth modes
+                # (the whole skirt lagging) like the stiff ones, and its fixed point is a minimum.
+                from .stepper import correct
+
+                x0 = x_new.detach().numpy().astype(np.float64)
+                x1 = correct(seq.model, cache, prob.inputs, x0, self.cfg.correct_clusters, 1, self.cfg.correct_smooth)
+                wm = torch.from_numpy(cache.masses * ~seq.model.pinned)
+                d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
+                loss = (wm * d2).sum() / wm.sum() / 1e-6
+                x_next = x1
+            else:
+                x_next = None
             self.opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.clip)
             self.opt.step()
-            xn = x_new.detach().numpy()
+            xn = x_new.detach().numpy() if x_next is None else x_next
             if not np.isfinite(xn).all():
                 raise PicaError(f"training diverged at iteration {it} (non-finite positions)")
             v = (xn - x) / self.dt
@@ -293,15 +327,26 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, max_states: int = 12) -> dict:
-        """Mean one-step error (mm) against the pool's classical next states, held-out motions."""
-        errs = []
+        """Mean one-step error (mm) against the pool's classical next states, held-out motions:
+        the network's answer, and (loss "cycle") that answer after the two-grid correction."""
+        from .stepper import correct
+
+        errs, cyc = [], []
         for seq in self.val_pool:
             cache = self.cache(seq)
             ts = np.linspace(1, len(seq.x) - 2, min(max_states, len(seq.x) - 2)).astype(int)
             for t in ts:
-                x_new, _, _ = self.net_step(seq, cache, seq.x[t], seq.v[t], t)
-                errs.append(np.linalg.norm(x_new.numpy() - seq.x[t + 1], axis=1).mean() * 1000)
-        return {"val_step_err_mm": float(np.mean(errs)) if errs else float("nan")}
+                x_new, _, prob = self.net_step(seq, cache, seq.x[t], seq.v[t], t)
+                x_new = x_new.numpy()
+                errs.append(np.linalg.norm(x_new - seq.x[t + 1], axis=1).mean() * 1000)
+                if self.cfg.loss == "cycle":
+                    x1 = correct(seq.model, cache, prob.inputs, x_new, self.cfg.correct_clusters, 1,
+                                 self.cfg.correct_smooth)
+                    cyc.append(np.linalg.norm(x1 - seq.x[t + 1], axis=1).mean() * 1000)
+        out = {"val_step_err_mm": float(np.mean(errs)) if errs else float("nan")}
+        if cyc:
+            out["val_cycle_err_mm"] = float(np.mean(cyc))
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:

@@ -187,16 +187,19 @@ def plot_speed_vs_error(reports: dict, path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
+    fig, ax = plt.subplots(figsize=(7.5, 5.0))
     markers = "osD^v<>px*"
+    # one colour per method (the same in every scene), one marker per scene
+    names = list(dict.fromkeys(n for rep in reports.values() for n in rep if not n.startswith("_") and n != "reference"))
+    cmap = plt.get_cmap("tab20")
     for i, (scene, rep) in enumerate(reports.items()):
         for name, r in rep.items():
             if name.startswith("_") or name == "reference":
                 continue
-            ax.scatter(r["ms_per_frame"], max(r["step_err_mean_mm"], 1e-3), marker=markers[i % len(markers)],
+            xy = (r["ms_per_frame"], max(r["step_err_mean_mm"], 1e-3))
+            ax.scatter(*xy, marker=markers[i % len(markers)], color=cmap(names.index(name) % 20),
                        label=f"{scene}: {name}")
-            ax.annotate(name, (r["ms_per_frame"], max(r["step_err_mean_mm"], 1e-3)), fontsize=7,
-                        xytext=(3, 3), textcoords="offset points")
+            ax.annotate(name, xy, fontsize=6, xytext=(3, 3), textcoords="offset points")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("time per frame (ms)")

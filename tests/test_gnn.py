@@ -225,6 +225,31 @@ def test_cycle_loss_fine_tuning_from_a_checkpoint_needs_less_correction(tmp_path
         Trainer(TrainConfig(**base, loss="l2"), pool, [])
 
 
+def test_pool_specs_jitter_the_training_motions_only_when_asked():
+    """motion_jitter 0 keeps the committed pool's specs (no parameters drawn); 0.3 draws each
+    training motion's parameters within 30% of their defaults and bounds, and the motion
+    generator accepts them; the validation motions stay at their defaults."""
+    from pica_ti.motion import make_motion, motion_params
+    from pica_ti.nn.train import TrainConfig, pool_specs
+
+    plain_train, plain_val = pool_specs(TrainConfig())
+    assert all("params" not in s for s in plain_train + plain_val)
+    train, val = pool_specs(TrainConfig(motion_jitter=0.3))
+    assert all("params" not in s for s in val)
+    seen = set()
+    for s in train:
+        spec = motion_params(s["motion"])
+        assert set(s["params"]) == {k for k, v in spec.items() if k != "ramp" and v[0]}
+        for k, v in s["params"].items():
+            default, lo, hi, _ = spec[k]
+            assert lo <= v <= hi and abs(v / default - 1.0) <= 0.3 + 1e-12, (s["motion"], k, v)
+            seen.add(round(v / default, 6))
+        make_motion(s["motion"], frames=4, fps=30, **s["params"])
+    assert len(seen) > 20  # drawn, not all the defaults
+    with pytest.raises(PicaError, match="motion_jitter must be in"):
+        pool_specs(TrainConfig(motion_jitter=1.5))
+
+
 @pytest.mark.parametrize("opts,message", [(dict(coarse=-1), "coarse must be an integer >= 0"),
                                           (dict(coarse=True), "coarse must be an integer >= 0"),
                                           (dict(coarse=8, coarse_iters=1.5), "coarse_iters must be an integer >= 0"),

@@ -34,6 +34,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=d.frames, help="frames per rollout")
     ap.add_argument("--lr", type=float, default=d.lr)
     ap.add_argument("--max-rollout", type=int, default=d.max_rollout)
+    ap.add_argument("--motion-jitter", type=float, default=d.motion_jitter,
+                    help="draw each training motion's parameters within default*(1 +- J) (0: defaults)")
     ap.add_argument("--lr-final", type=float, default=d.lr_final, help="learning rate at the last iteration")
     ap.add_argument("--collision-w0", type=float, default=d.collision_w0,
                     help="initial weight of the collision penalty (1: no ramp, for fine-tuning)")
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
     cfg = TrainConfig(seed=a.seed, iterations=a.iterations, minutes=a.minutes, latent=a.latent, steps=a.steps,
                       levels=a.levels, sequences=a.sequences, frames=a.frames, lr=a.lr, lr_final=a.lr_final,
                       collision_w0=a.collision_w0, max_rollout=a.max_rollout, threads=a.threads, init=a.init,
-                      loss=a.loss, correct_clusters=a.correct_clusters,
+                      loss=a.loss, correct_clusters=a.correct_clusters, motion_jitter=a.motion_jitter,
                       correct_smooth=a.correct_smooth)
     try:
         tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name)

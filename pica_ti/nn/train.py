@@ -61,6 +61,10 @@ class TrainConfig:
     val_motions: tuple = ("run", "jump")
     val_sequences: int = 2
     speed_range: tuple = (0.7, 1.4)
+    # each motion parameter drawn in default * [1 - j, 1 + j] (within its bounds; 0: the
+    # defaults, as the committed checkpoint's pool): the committed network learned its four
+    # training motions but not run and jump, and only the speed was varied
+    motion_jitter: float = 0.0
     fps: float = 30.0
     body_topology: str = "notoes_collapse10pc"
     checkpoint_every: int = 200
@@ -74,6 +78,13 @@ class TrainConfig:
     loss: str = "energy"
     correct_clusters: int = 128
     correct_smooth: int = 3
+
+    def check(self) -> None:
+        """PicaError naming the setting that is out of its range."""
+        if not 0.0 <= self.motion_jitter < 1.0:
+            raise PicaError(f"train: motion_jitter must be in [0, 1), got {self.motion_jitter!r}")
+        if self.loss not in ("energy", "cycle"):
+            raise PicaError(f"train: loss must be 'energy' or 'cycle', got {self.loss!r}")
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -121,7 +132,8 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
     g = GarmentSpec(name=spec["template"], template=spec["template"], params={"edge_length": spec["edge_length"]},
                     mesh=None, pins="top", edge_length=None, material=mat, where=f"pool {spec['template']}")
     sc.garments = [g]
-    sc.motion = {"name": spec["motion"], "speed": spec["speed"], "params": {}, "file": None}
+    sc.motion = {"name": spec["motion"], "speed": spec["speed"], "params": dict(spec.get("params", {})),
+                 "file": None}
     sc.frames = cfg.frames
     sc.stepper = "classical"
     res = run_scene(sc, frames=cfg.frames, progress=progress)
@@ -141,15 +153,34 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
     return Sequence(model, frames, x, v, pins, spec)
 
 
+def sample_motion_params(rng: np.random.Generator, motion: str, jitter: float) -> dict:
+    """Parameters of ``motion`` drawn in default * [1 - jitter, 1 + jitter], clipped to their
+    bounds (:func:`pica_ti.motion.motion_params`); the blend-in ramp and unset or zero
+    defaults are kept."""
+    from ..motion import motion_params
+
+    out = {}
+    for k, (default, lo, hi, _doc) in motion_params(motion).items():
+        if k == "ramp" or not default:
+            continue
+        out[k] = float(np.clip(default * rng.uniform(1.0 - jitter, 1.0 + jitter), lo, hi))
+    return out
+
+
 def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
-    """The (training, validation) sequence specs, drawn from the seed."""
+    """The (training, validation) sequence specs, drawn from the seed (validation motions
+    keep their default parameters and material)."""
+    cfg.check()
     rng = np.random.default_rng(cfg.seed)
 
     def spec(motions, default=False):
         m = Material() if default else sample_material(rng)
-        return {"template": str(rng.choice(cfg.templates)), "edge_length": float(rng.choice(cfg.edge_lengths)),
-                "motion": str(rng.choice(motions)), "speed": float(rng.uniform(*cfg.speed_range)),
-                "material": asdict(m)}
+        out = {"template": str(rng.choice(cfg.templates)), "edge_length": float(rng.choice(cfg.edge_lengths)),
+               "motion": str(rng.choice(motions)), "speed": float(rng.uniform(*cfg.speed_range)),
+               "material": asdict(m)}
+        if cfg.motion_jitter and not default:
+            out["params"] = sample_motion_params(rng, out["motion"], cfg.motion_jitter)
+        return out
 
     return [spec(cfg.motions) for _ in range(cfg.sequences)], [spec(cfg.val_motions, True) for _ in range(cfg.val_sequences)]
 
@@ -168,7 +199,7 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple
         if path.is_file():
             with open(path, "rb") as fh:
                 seq = pickle.load(fh)
-            if seq.spec.get("material") != s["material"]:
+            if seq.spec.get("material") != s["material"] or seq.spec.get("params", {}) != s.get("params", {}):
                 seq = None
         if seq is None:
             seq = make_sequence(s, cfg)
@@ -193,8 +224,7 @@ class Trainer:
         self.train_pool, self.val_pool = train_pool, val_pool
         self.net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), cfg.latent,
                             cfg.steps, cfg.levels)
-        if cfg.loss not in ("energy", "cycle"):
-            raise PicaError(f"train: loss must be 'energy' or 'cycle', got {cfg.loss!r}")
+        cfg.check()
         if cfg.init:
             from .stepper import load_checkpoint
 

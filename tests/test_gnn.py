@@ -145,6 +145,31 @@ def tiny_setup(body):
     return model, frames
 
 
+@pytest.mark.parametrize("name", ["gnn_default", "gnn_small_jitter"])
+def test_committed_checkpoints_load_and_step(tiny_setup, name):
+    """Each committed checkpoint matches this code's layout and architecture and gives a
+    finite step that lowers the energy below the inertial guess's."""
+    from pica_ti.cloth import ClothState
+    from pica_ti.nn.stepper import WEIGHTS_DIR, NeuralStepper, step_problem
+
+    model, frames = tiny_setup
+    st = NeuralStepper(WEIGHTS_DIR / f"{name}.pt", strain_limit=None, project_collisions=False)
+    x0 = model.skinned(frames[0].transforms)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x1 = st.step(model, ClothState(x0, np.zeros_like(x0)), frames[0], frames[1], 1 / 30).x
+    assert np.isfinite(x1).all()
+    cache = st.cache_for(model, frames[0])
+    pin = model.skinned(frames[1].transforms)
+    prob = step_problem(model, cache, x0, np.zeros_like(x0), frames[0].vertices, frames[1].vertices, x0, pin,
+                        1 / 30, st.contact)
+    guess = x0.copy()
+    guess[model.pinned] = pin[model.pinned]
+    K = cache.kernels
+    K.set_inputs(prob.inputs)
+    assert K.energy(x1) < K.energy(guess)
+
+
 def test_untrained_parameters_warn_and_a_floating_garment_is_refused(tiny_setup):
     from pica_ti.cloth import BodyFrame, ClothModel, ClothState
     from pica_ti.nn.stepper import NeuralStepper

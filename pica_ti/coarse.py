@@ -120,19 +120,13 @@ class _GalerkinPlan:
         return out
 
 
-def _galerkin(K, model, labels: np.ndarray, C: int) -> np.ndarray:
-    """P^T H P (3C, 3C) from the Hessian blocks the kernels hold (after ``K._hessian()``);
-    builds the plan each call (:func:`coarse_correction` caches it on the kernels)."""
-    return _GalerkinPlan(model, labels, C).assemble(K)
-
-
 def _plan(K, model, labels: np.ndarray, C: int) -> _GalerkinPlan:
-    key = (id(model), labels.ctypes.data, len(labels), C)
+    """The plan for (model, labels), kept on the garment's kernels K (one clustering each)."""
     cached = getattr(K, "_galerkin_plan", None)
-    if cached is None or cached[0] != key or not np.array_equal(cached[2], labels):
-        cached = (key, _GalerkinPlan(model, labels, C), labels.copy())
+    if cached is None or cached[0] != (id(model), C) or not np.array_equal(cached[1], labels):
+        cached = ((id(model), C), labels.copy(), _GalerkinPlan(model, labels, C))
         K._galerkin_plan = cached
-    return cached[1]
+    return cached[2]
 
 
 def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarray,

@@ -17,22 +17,18 @@ from pica_ti.cloth import ClothModel
 from pica_ti.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.garment import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.coarse import _galerkin, cluster_labels, coarse_correction, jacobi_smooth
+from pica_ti.coarse import _GalerkinPlan, cluster_labels, coarse_correction, jacobi_smooth
+
+from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
 
 F64 = runtime.ensure().precision == "f64"
 
 
 def wavy(n=9, size=0.3):
-    u = np.linspace(0, size, n)
-    A, B = np.meshgrid(u, u, indexing="ij")
-    v = np.stack([A.ravel(), 1.0 - B.ravel(), 0.01 * np.sin(9 * A.ravel()) * np.cos(7 * B.ravel())], 1)
-    idx = np.arange(n * n).reshape(n, n)
-    f = []
-    for i in range(n - 1):
-        for j in range(n - 1):
-            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i, j + 1], idx[i + 1, j + 1]
-            f += [[a, b, c], [b, d, c]]
-    return v, np.array(f)
+    """test_mass_spring's vertical sheet (top edge at y = 1), made non-flat."""
+    v, f, _ = sheet(n, size)
+    v[:, 2] = 0.01 * np.sin(9 * v[:, 0]) * np.cos(7 * (1.0 - v[:, 1]))
+    return v, f
 
 
 MAT = Material(density=0.2, stretch=60.0, shear=10.0, bending=2e-5, damping=0.01, friction=0.0)
@@ -82,7 +78,7 @@ def test_galerkin_matrix_matches_hessian_vector_products():
     K._hessian()
     lab = cluster_labels(m.rest, m.faces, m.pinned, 6)
     C, n = 6, m.num_vertices
-    Hc = _galerkin(K, m, lab, C)
+    Hc = _GalerkinPlan(m, lab, C).assemble(K)
     # independent: P^T (H P) with H P column by column from the matrix-free kernel
     ref = np.zeros((3 * C, 3 * C))
     for c in range(C):

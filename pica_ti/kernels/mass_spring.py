@@ -303,9 +303,7 @@ class ImplicitEulerStepper(Stepper):
 
         if id(model) not in self._labels:
             self._labels[id(model)] = cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
-        x = x.copy()
-        x[model.pinned] = inputs.pin_target[model.pinned]
-        # coarse first: a rigid or smooth motion (a free fall) is then taken exactly, and the
+        # x arrives pinned (_solve), and every stage keeps the pinned rows; coarse first: a rigid or smooth motion (a free fall) is then taken exactly, and the
         # smoother only sees the fine error; a second coarse step removes the smooth error
         # the smoother's uneven diagonal scaling puts back
         labels = self._labels[id(model)]

@@ -304,15 +304,17 @@ class Trainer:
         losses = []
         for k in range(r):
             x_new, inputs, prob = self.net_step(seq, cache, x, v, t + k, w)
-            E = IncrementalPotential.apply(x_new, params, cache.kernels, inputs)
-            E0 = cache.kernels.energy(prob.x_pred)
-            if scale is None:
-                scale = self.loss_scale(cache, seq, t, E0)
-            # a rollout state far from equilibrium (k > 0) can drop far more than that: its
-            # weight is capped so one bad state does not swamp the batch (a positive detached
-            # weight changes the step size, not the minimiser)
-            loss = (E - E0) / max(scale, float(E0 - E.detach()))
-            if self.cfg.loss == "cycle":
+            x_next = None
+            if self.cfg.loss == "energy":
+                E = IncrementalPotential.apply(x_new, params, cache.kernels, inputs)
+                E0 = cache.kernels.energy(prob.x_pred)
+                if scale is None:
+                    scale = self.loss_scale(cache, seq, t, E0)
+                # a rollout state far from equilibrium (k > 0) can drop far more than that: its
+                # weight is capped so one bad state does not swamp the batch (a positive
+                # detached weight changes the step size, not the minimiser)
+                loss = (E - E0) / max(scale, float(E0 - E.detach()))
+            else:
                 # the correction descends the energy from the network's answer; the loss is the
                 # mass-weighted mean squared length of that descent (mm^2): zero only where the
                 # answer needs no correction. Unlike the energy, it weighs the soft, smooth modes
@@ -325,8 +327,6 @@ class Trainer:
                 d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
                 loss = (wm * d2).sum() / wm.sum() / 1e-6
                 x_next = x1
-            else:
-                x_next = None
             self.opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.clip)

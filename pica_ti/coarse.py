@@ -168,6 +168,24 @@ def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.nd
     return x
 
 
+def two_grid_cycle(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarray, smooth: int,
+                   sweeps: int = 1) -> np.ndarray:
+    """``x`` (N,3) m after a two-grid cycle on the energy of ``inputs``: a coarse step over
+    ``labels``, then ``sweeps`` times ``smooth`` block-Jacobi steps and another coarse step
+    (smooth = 0: the coarse step alone). Coarse first: a rigid or smooth motion (a free
+    fall) is then taken exactly and the smoother only sees the fine error; the coarse step
+    after it removes the smooth error the smoother's uneven diagonal scaling puts back.
+    Each coarse step assembles and factors its own Hessian: reusing the first step's factor
+    saved about 13 ms per step at 5k vertices but cost accuracy (held-out run, two sweeps
+    after the network: 2.52 -> 3.10 mm)."""
+    x = coarse_correction(K, model, inputs, x, labels)
+    if smooth:
+        for _ in range(sweeps):
+            x = jacobi_smooth(K, inputs, x, smooth)
+            x = coarse_correction(K, model, inputs, x, labels)
+    return x
+
+
 def jacobi_smooth(K, inputs: StepInputs, x: np.ndarray, steps: int) -> np.ndarray:
     """``x`` (N,3) m after ``steps`` block-Jacobi gradient steps (the classical solver's 3x3
     diagonal preconditioner) on the energy of ``inputs``, each backtracked until the energy

@@ -29,6 +29,7 @@ METHODS = {
     "reference": ("classical", dict(REFERENCE)),  # the cloth benchmark's converged setting
     "classical": ("classical", {}),
     "classical-n3": ("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64)),
+    "classical-n2": ("classical", dict(newton_iters=2, first_pass_iters=1, cg_iters=64)),
     "classical-n1": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
     # no Newton: per contact pass a two-grid cycle (Galerkin step over 128 clusters, Jacobi
     # smoothing: 1 step in the first pass, 3 in the second, Galerkin step); the same cycle as
@@ -40,13 +41,17 @@ METHODS = {
     "neural+n1": ("neural", dict(refine=1, refine_cg=32, coarse=0)),  # the same solver work as classical-n1
     "neural+c128": ("neural", dict(coarse=128, smooth=0)),  # plus one frictionless Galerkin step (128 clusters)
     "neural+c128+n1": ("neural", dict(coarse=128, smooth=0, refine=1, refine_cg=32)),
-    # the stepper's default: a two-grid cycle with friction after the network (Galerkin step,
-    # 3 Jacobi smoothing steps, Galerkin step)
-    "neural+cycle": ("neural", dict(coarse=128, smooth=3)),
+    # the stepper's default: a two-grid cycle with friction (lagged from the network's base)
+    # after the network: Galerkin step, then twice 3 Jacobi smoothing steps and a Galerkin step
+    "neural+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2)),
+    "neural+cycle1": ("neural", dict(coarse=128, smooth=3, sweeps=1)),  # one smoothing sweep
+    # the ablation: the same stepper with the network's answer replaced by its base
+    "jacobi+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2, use_network=False)),
     "skinned": ("skinned", {}),
 }
-DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n1", "classical-2grid", "neural",
-                   "neural-raw", "neural+n1", "neural+c128", "neural+c128+n1", "neural+cycle", "skinned")
+DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n2", "classical-n1", "classical-2grid",
+                   "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "jacobi+cycle",
+                   "skinned")
 
 
 def make_method(name: str, substeps, checkpoint=None):

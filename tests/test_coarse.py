@@ -17,7 +17,7 @@ from pica_ti.cloth import ClothModel
 from pica_ti.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.garment import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.coarse import _GalerkinPlan, cluster_labels, coarse_correction, jacobi_smooth
+from pica_ti.coarse import _GalerkinPlan, cluster_labels, coarse_correction, jacobi_smooth, two_grid_cycle
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
 
@@ -141,6 +141,30 @@ def test_jacobi_smoothing_descends_towards_the_minimum_and_keeps_pins():
         assert E_star <= E[10]
         np.testing.assert_array_equal(y[m.pinned], x[m.pinned])
         np.testing.assert_allclose(jacobi_smooth(K, inputs, x, 10), y, atol=1e-12)
+
+
+def test_two_grid_sweeps_compose_the_stages_and_each_sweep_gets_closer_to_the_minimum():
+    """two_grid_cycle is coarse, then per sweep smooth and coarse (checked against calling
+    the stages by hand); every sweep lowers the energy and two leave less of the gap to the
+    converged minimum than one."""
+    for seed in range(2):
+        m, K, inputs, x = case(seed=seed)
+        lab = cluster_labels(m.rest, m.faces, m.pinned, 6)
+        y = coarse_correction(K, m, inputs, x, lab)
+        by_hand = [y]
+        for _ in range(2):
+            y = coarse_correction(K, m, inputs, jacobi_smooth(K, inputs, y, 3), lab)
+            by_hand.append(y)
+        for sweeps in (1, 2):
+            np.testing.assert_allclose(two_grid_cycle(K, m, inputs, x, lab, 3, sweeps), by_hand[sweeps], atol=1e-12)
+        np.testing.assert_allclose(two_grid_cycle(K, m, inputs, x, lab, 0, 2), by_hand[0], atol=1e-12)
+        K.set_inputs(inputs)
+        lab_all = cluster_labels(m.rest, m.faces, m.pinned, m.num_vertices)
+        E_star = K.energy(coarse_correction(K, m, inputs, x, lab_all, iterations=40))
+        E = [K.energy(x)] + [K.energy(b) for b in by_hand]
+        assert all(b < a for a, b in zip(E, E[1:])), E
+        assert E[3] - E_star < 0.8 * (E[2] - E_star), E
+        np.testing.assert_array_equal(by_hand[2][m.pinned], x[m.pinned])
 
 
 @pytest.mark.skipif(not F64, reason="finite differences need f64")

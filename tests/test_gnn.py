@@ -145,7 +145,7 @@ def tiny_setup(body):
     return model, frames
 
 
-@pytest.mark.parametrize("name", ["gnn_default", "gnn_small_jitter"])
+@pytest.mark.parametrize("name", ["gnn_small_jitter", "gnn_latent32"])
 def test_committed_checkpoints_load_and_step(tiny_setup, name):
     """Each committed checkpoint matches this code's layout and architecture and gives a
     finite step that lowers the energy below the inertial guess's."""
@@ -257,7 +257,7 @@ def test_pool_specs_jitter_the_training_motions_only_when_asked():
     from pica_ti.motion import make_motion, motion_params
     from pica_ti.nn.train import TrainConfig, pool_specs
 
-    plain_train, plain_val = pool_specs(TrainConfig())
+    plain_train, plain_val = pool_specs(TrainConfig(motion_jitter=0.0))
     assert all("params" not in s for s in plain_train + plain_val)
     train, val = pool_specs(TrainConfig(motion_jitter=0.3))
     assert all("params" not in s for s in val)
@@ -278,12 +278,33 @@ def test_pool_specs_jitter_the_training_motions_only_when_asked():
 @pytest.mark.parametrize("opts,message", [(dict(coarse=-1), "coarse must be an integer >= 0"),
                                           (dict(coarse=True), "coarse must be an integer >= 0"),
                                           (dict(coarse=8, coarse_iters=1.5), "coarse_iters must be an integer >= 0"),
-                                          (dict(smooth=-2), "smooth must be an integer >= 0")])
+                                          (dict(smooth=-2), "smooth must be an integer >= 0"),
+                                          (dict(sweeps=-1), "sweeps must be an integer >= 0"),
+                                          (dict(use_network="no"), "use_network must be true or false")])
 def test_bad_coarse_settings_are_named(opts, message):
     from pica_ti.nn.stepper import NeuralStepper
 
     with pytest.raises(PicaError, match=message):
         NeuralStepper(**opts)
+
+
+def test_the_ablation_without_the_network_ignores_the_checkpoint(tiny_setup):
+    """use_network=False steps from the network's base alone: the same answer whichever
+    checkpoint is loaded, and not the answer with the network."""
+    from pica_ti.cloth import ClothState
+    from pica_ti.nn.stepper import WEIGHTS_DIR, NeuralStepper
+
+    model, frames = tiny_setup
+    x0 = model.skinned(frames[0].transforms)
+    out = {}
+    for name in ("gnn_small_jitter", "gnn_latent32"):
+        for net in (True, False):
+            st = NeuralStepper(WEIGHTS_DIR / f"{name}.pt", coarse=16, use_network=net)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                out[name, net] = st.step(model, ClothState(x0, np.zeros_like(x0)), frames[0], frames[1], 1 / 30).x
+    np.testing.assert_array_equal(out["gnn_small_jitter", False], out["gnn_latent32", False])
+    assert np.abs(out["gnn_small_jitter", True] - out["gnn_small_jitter", False]).max() > 1e-5
 
 
 def test_coarse_correction_lowers_the_network_step_energy(tiny_setup):

@@ -7,10 +7,10 @@
     everywhere; penetration and stretch within the limits the classical solver meets
     (tests/test_hard_cases.py) on the scenes where the neural stepper (network, safeguards
     and two-grid cycle: its defaults) meets them, and a strict expected failure, with the
-    measured figure, on the two where it does not.
+    measured figure, on the one where it does not.
 
-The bounds are the measured figures of the committed checkpoint with a margin (README,
-"Neural stepper"); they are looser than the issue's targets where the network misses them.
+The network alone is held to its measured figures with a margin (README, "Neural stepper");
+the stepper's default (network, then two two-grid sweeps) to the issue's target itself.
 """
 import warnings
 
@@ -21,10 +21,10 @@ from pica_ti.compare import make_method, one_step_errors, setup_scene
 from pica_ti.scene import SCENE_DIR, load_scene
 from pica_ti.simulate import run_scene
 
-# measured with the committed checkpoint (the network alone, method "neural") on 4 states each
-# (README, "Neural stepper"): run 8.7 / 61 mm and gap 0.25, jump 5.1 / 26 mm and gap 0.42.
-# The issue's target (3 mm, 0.05) is not met; these bounds hold the checkpoint to what it
-# does, with a margin.
+# measured with the default checkpoint (gnn_small_jitter.pt; the network alone, method
+# "neural") on 4 states each (README, "Neural stepper"): run 7.3 / 54 mm and gap 0.21, jump
+# 5.3 / 21 mm and gap 0.38. The network alone misses the issue's target (3 mm, 0.05); these
+# bounds hold it to what it does, with a margin.
 STEP_ERR_MEAN_MM = 12.0
 STEP_ERR_MAX_MM = 80.0
 ENERGY_GAP = 0.7  # the inertial guess x_t + dt v_t has gap 1 by definition
@@ -68,25 +68,26 @@ def test_coarse_correction_removes_part_of_the_network_error(held_out, motion):
 
 
 @pytest.mark.parametrize("motion", ["run", "jump"])
-def test_two_grid_cycle_after_the_network_brings_it_near_the_target(held_out, motion):
-    """The stepper's default, the network then a two-grid cycle with friction (measured: run
-    3.89 mm and gap 0.047, inside the issue's 5%; jump 2.70 mm, inside its 3 mm, and gap
-    0.111): against one frictionless coarse step (run 5.67 / 0.120, jump 3.66 / 0.266)."""
+def test_the_default_stepper_meets_the_issue_target_on_unseen_motions(held_out, motion):
+    """The stepper's default, the network then two two-grid sweeps with friction lagged from
+    the network's base, within the issue's target: mean error under 3 mm and energy gap
+    under 5% (measured: run 2.52 mm / 0.026, jump 2.03 mm / 0.048), and well ahead of one
+    frictionless coarse step."""
     c, cyc = held_out[motion]["neural+c128"], held_out[motion]["neural+cycle"]
-    assert cyc["step_err_mean_mm"] < 0.85 * c["step_err_mean_mm"]
-    assert cyc["energy_gap"] < 0.6 * c["energy_gap"]
-    assert cyc["step_err_mean_mm"] < 5.0 and cyc["energy_gap"] < 0.15
+    assert cyc["step_err_mean_mm"] < 3.0
+    assert cyc["energy_gap"] < 0.05
+    assert cyc["step_err_mean_mm"] < 0.8 * c["step_err_mean_mm"]
+    assert cyc["energy_gap"] < 0.5 * c["energy_gap"]
 
 
 ROLLOUT_SCENES = [SCENE_DIR / "default.yaml"] + sorted((SCENE_DIR / "hard").glob("*.yaml"))
 
-#: hard scenes where the neural stepper (committed network + its two-grid cycle, the
-#: default) misses the limits over 60 frames, with what was measured (penetration fraction
-#: max, stretch max); strict, so a better stepper that passes one makes this list fail
-#: until it is updated. README "Neural stepper" has the table.
+#: hard scenes where the neural stepper (its defaults: the default network, its two-grid
+#: sweeps and safeguards) misses the limits over 60 frames, with what was measured
+#: (penetration fraction max, stretch max); strict, so a better stepper that passes one makes
+#: this list fail until it is updated. README "Neural stepper" has the table.
 MISSES = {
-    "jump_3g": "penetration 0.51%, stretch 1.61",
-    "spin_3rps": "penetration 2.2%, stretch 3.94",
+    "spin_3rps": "penetration 0.92%, stretch 2.93",
 }
 
 

@@ -1,12 +1,12 @@
 #!/usr/bin/env python
 """Train the neural cloth stepper on the one energy (see pica_ti/nn/train.py).
 
-    python tools/train_gnn.py --out pica_ti/nn/weights --minutes 25 --seed 0
+    python tools/train_gnn.py --minutes 32 --threads 1   # retrains the default checkpoint
 
 Writes OUT/NAME.pt (inference weights), OUT/NAME.json (config + summary), OUT/NAME_log.jsonl
 (per-iteration loss and validation error) and a resumable OUT/NAME_state.pt; --resume
 continues an interrupted run with the same options. The classical-solver pool is cached in
---pool (default OUT/pool).
+--pool (default out/gnn_pool, outside the package).
 """
 import argparse
 import sys
@@ -22,8 +22,8 @@ def main(argv=None) -> int:
     d = TrainConfig()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="pica_ti/nn/weights", help="output folder")
-    ap.add_argument("--name", default="gnn_default", help="file stem of the outputs")
-    ap.add_argument("--pool", default=None, help="folder caching the classical rollouts (default OUT/pool)")
+    ap.add_argument("--name", default="gnn_small_jitter", help="file stem of the outputs (default: the committed default's)")
+    ap.add_argument("--pool", default="out/gnn_pool", help="folder caching the classical rollouts")
     ap.add_argument("--iterations", type=int, default=d.iterations, help="training samples (curriculum length)")
     ap.add_argument("--minutes", type=float, default=None, help="stop after this much wall-clock time")
     ap.add_argument("--seed", type=int, default=d.seed)

@@ -299,18 +299,12 @@ class ImplicitEulerStepper(Stepper):
 
     def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
                  smooth: int) -> np.ndarray:
-        from ..coarse import cluster_labels, coarse_correction, jacobi_smooth
+        from ..coarse import cluster_labels, two_grid_cycle
 
         if id(model) not in self._labels:
             self._labels[id(model)] = cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
-        # x arrives pinned (_solve), and every stage keeps the pinned rows; coarse first: a rigid or smooth motion (a free fall) is then taken exactly, and the
-        # smoother only sees the fine error; a second coarse step removes the smooth error
-        # the smoother's uneven diagonal scaling puts back
-        labels = self._labels[id(model)]
-        x = coarse_correction(K, model, inputs, x, labels)
-        if smooth:
-            x = jacobi_smooth(K, inputs, x, smooth)
-            x = coarse_correction(K, model, inputs, x, labels)
+        # x arrives pinned (_solve), and every stage keeps the pinned rows
+        x = two_grid_cycle(K, model, inputs, x, self._labels[id(model)], smooth)
         rep.energy = K.energy(x)
         return x
 

@@ -32,12 +32,12 @@ from ..energy import StepInputs, material_params
 from ..errors import PicaError
 from .. import mesh_ops
 from . import features as F
-from ..coarse import cluster_labels, coarse_correction, jacobi_smooth
+from ..coarse import cluster_labels, coarse_correction, two_grid_cycle
 from .gnn import ClothGNN
 from .graph import build_graph
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_CHECKPOINT = WEIGHTS_DIR / "gnn_default.pt"
+DEFAULT_CHECKPOINT = WEIGHTS_DIR / "gnn_small_jitter.pt"
 
 
 @dataclass
@@ -148,7 +148,7 @@ def load_checkpoint(path: str | Path | None = None) -> tuple[ClothGNN, dict]:
 class NeuralStepper(Stepper):
     """The trained GNN as a stepper.
 
-    checkpoint: path (default: the committed ``weights/gnn_default.pt``); substeps: "auto"
+    checkpoint: path (default: the committed ``weights/gnn_small_jitter.pt``); substeps: "auto"
     (frames longer than the network's dt are split into steps of that dt) or an integer;
     project_collisions, strain_limit (edge length over rest length, None: off): the
     position-level safeguards of the module docstring; threads: torch threads (None: unchanged);
@@ -157,14 +157,17 @@ class NeuralStepper(Stepper):
     work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both;
     coarse: clusters of the Galerkin correction applied to the network's answer (0: off;
     see :mod:`pica_ti.coarse`), coarse_iters: its Newton steps; smooth: 0 (one frictionless
-    coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`)."""
+    coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`);
+    sweeps: its smoothing sweeps, each followed by a coarse step (default 2); use_network:
+    False replaces the network's answer by its base (the inertial guess plus one Jacobi step),
+    the ablation compare.py reports as ``jacobi+cycle``."""
 
     name = "neural"
 
     def __init__(self, checkpoint: str | Path | None = None, substeps: int | str = "auto",
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
                  refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1,
-                 smooth: int = 3):
+                 smooth: int = 3, sweeps: int = 2, use_network: bool = True):
         from ..kernels.mass_spring import ContactSettings, ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
@@ -177,10 +180,13 @@ class NeuralStepper(Stepper):
         if strain_limit is not None and not (isinstance(strain_limit, (int, float)) and strain_limit > 1.0):
             raise PicaError(f"stepper 'neural': strain_limit must be a number > 1 or None, got {strain_limit!r}")
         self.strain_limit = strain_limit
-        for k, v in (("coarse", coarse), ("coarse_iters", coarse_iters), ("smooth", smooth)):
+        for k, v in (("coarse", coarse), ("coarse_iters", coarse_iters), ("smooth", smooth), ("sweeps", sweeps)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise PicaError(f"stepper 'neural': {k} must be an integer >= 0, got {v!r}")
-        self.coarse, self.coarse_iters, self.smooth = coarse, coarse_iters, smooth
+        self.coarse, self.coarse_iters, self.smooth, self.sweeps = coarse, coarse_iters, smooth, sweeps
+        if not isinstance(use_network, bool):
+            raise PicaError(f"stepper 'neural': use_network must be true or false, got {use_network!r}")
+        self.use_network = use_network
         if threads is not None:
             torch.set_num_threads(threads)
         self._cache: dict[int, GarmentCache] = {}
@@ -249,12 +255,15 @@ class NeuralStepper(Stepper):
                 raise PicaError(f"stepper 'neural': garment '{model.name}' has no vertex within "
                                 f"{F.BODY_RADIUS} m of the body at its first step, so the network has no "
                                 f"body edges; it was trained on worn garments (use the classical stepper)")
-        with torch.no_grad():
-            a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask)
-        x_new = prob.x_pred + F.VEL_SCALE * a.double().numpy()
+        x_new = prob.x_pred.copy()
+        if self.use_network:
+            with torch.no_grad():
+                a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask)
+            x_new += F.VEL_SCALE * a.double().numpy()
         x_new[model.pinned] = pin[model.pinned]
         if self.coarse:
-            x_new = correct(model, cache, prob.inputs, x_new, self.coarse, self.coarse_iters, self.smooth)
+            x_new = correct(model, cache, prob.inputs, x_new, self.coarse, self.coarse_iters, self.smooth,
+                            self.sweeps, friction_from=prob.x_pred)
         if self.strain_limit:
             x_new = limit_strain(x_new, model.edges, model.rest_lengths, ~model.pinned, self.strain_limit)
         if self.project:
@@ -263,28 +272,28 @@ class NeuralStepper(Stepper):
 
 
 def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.ndarray, clusters: int,
-            iterations: int = 1, smooth: int = 0) -> np.ndarray:
+            iterations: int = 1, smooth: int = 0, sweeps: int = 1,
+            friction_from: np.ndarray | None = None) -> np.ndarray:
     """The correction applied to a network answer ``x`` (N,3) m (stepper and trainer share it).
 
     smooth = 0: ``iterations`` coarse Galerkin steps over ``clusters`` clusters, frictionless,
     as the network is stepped (friction lagged from the raw network answer, which may sit
     inside the body, glued the jump's skirt in this form: held-out error 5.1 -> 6.7 mm).
-    smooth = k > 0: a two-grid cycle on the energy with friction lagged from ``x`` (as the
-    classical solver's second pass lags it from its first): coarse step, k Jacobi smoothing
-    steps, coarse step. Lagging it from after the first coarse step instead was worse on the
-    held-out run (4.26 against 3.89 mm) and the same on jump. Every stage only lowers its
-    energy."""
+    smooth = k > 0: a two-grid cycle (:func:`pica_ti.coarse.two_grid_cycle`: coarse step,
+    then ``sweeps`` times k Jacobi steps and a coarse step) on the energy with friction, its
+    normal force lagged from ``friction_from`` (N,3) (default: ``x``), as the classical
+    solver's second pass lags it from its first. The stepper lags it from the network's
+    base (the inertial guess plus one Jacobi step): on the held-out run 3.08 mm against
+    3.78 from the network's answer, whose contact depths are its least trained output.
+    Every stage only lowers its energy."""
     if cache.clusters is None or cache.cluster_count != clusters:
         cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, clusters)
         cache.cluster_count = clusters
     K = cache.kernels
-    if smooth:
-        inputs = friction_inputs(model, inputs, x)
-    x = coarse_correction(K, model, inputs, x, cache.clusters, iterations)
-    if smooth:
-        x = jacobi_smooth(K, inputs, x, smooth)
-        x = coarse_correction(K, model, inputs, x, cache.clusters, iterations)
-    return x
+    if not smooth:
+        return coarse_correction(K, model, inputs, x, cache.clusters, iterations)
+    inputs = friction_inputs(model, inputs, x if friction_from is None else friction_from)
+    return two_grid_cycle(K, model, inputs, x, cache.clusters, smooth, sweeps)
 
 
 def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, free: np.ndarray, limit: float,

@@ -42,18 +42,18 @@ class TrainConfig:
     """Training settings (saved with the checkpoint). Times in seconds, lengths in metres."""
 
     seed: int = 0
-    iterations: int = 5000
+    iterations: int = 6000
     minutes: float | None = None  # stop early when this wall-clock budget is spent
     lr: float = 5e-4
     lr_final: float = 3e-5
     clip: float = 1.0
-    latent: int = 32
-    steps: int = 8
+    latent: int = 16
+    steps: int = 4
     levels: int = 3
     max_rollout: int = 4
     collision_w0: float = 0.01
     collision_ramp: tuple = (0.3, 0.7)  # fractions of the run over which the weight rises to 1
-    sequences: int = 20
+    sequences: int = 24
     frames: int = 40
     templates: tuple = ("skirt", "skirt", "dress", "tshirt", "pants")
     edge_lengths: tuple = (0.02, 0.025, 0.03, 0.04)
@@ -62,9 +62,9 @@ class TrainConfig:
     val_sequences: int = 2
     speed_range: tuple = (0.7, 1.4)
     # each motion parameter drawn in default * [1 - j, 1 + j] (within its bounds; 0: the
-    # defaults, as the committed checkpoint's pool): the committed network learned its four
-    # training motions but not run and jump, and only the speed was varied
-    motion_jitter: float = 0.0
+    # defaults, as gnn_latent32.pt's pool): that network learned its four training motions
+    # but not run and jump, when only the speed was varied
+    motion_jitter: float = 0.3
     fps: float = 30.0
     body_topology: str = "notoes_collapse10pc"
     checkpoint_every: int = 200
@@ -322,7 +322,8 @@ class Trainer:
                 from .stepper import correct
 
                 x0 = x_new.detach().numpy().astype(np.float64)
-                x1 = correct(seq.model, cache, prob.inputs, x0, self.cfg.correct_clusters, 1, self.cfg.correct_smooth)
+                x1 = correct(seq.model, cache, prob.inputs, x0, self.cfg.correct_clusters, 1, self.cfg.correct_smooth,
+                             friction_from=prob.x_pred)
                 wm = torch.from_numpy(cache.masses * ~seq.model.pinned)
                 d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
                 loss = (wm * d2).sum() / wm.sum() / 1e-6
@@ -371,7 +372,7 @@ class Trainer:
                 errs.append(np.linalg.norm(x_new - seq.x[t + 1], axis=1).mean() * 1000)
                 if self.cfg.loss == "cycle":
                     x1 = correct(seq.model, cache, prob.inputs, x_new, self.cfg.correct_clusters, 1,
-                                 self.cfg.correct_smooth)
+                                 self.cfg.correct_smooth, friction_from=prob.x_pred)
                     cyc.append(np.linalg.norm(x1 - seq.x[t + 1], axis=1).mean() * 1000)
         out = {"val_step_err_mm": float(np.mean(errs)) if errs else float("nan")}
         if cyc:
@@ -409,7 +410,7 @@ def export_weights(trainer: Trainer, path: Path, extra: dict | None = None) -> N
 
 
 def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume: bool = False,
-          progress: bool = True, name: str = "gnn_default") -> Trainer:
+          progress: bool = True, name: str = "gnn_small_jitter") -> Trainer:
     """Run (or resume) a training run; writes ``out_dir/{name}.pt`` (weights),
     ``{name}.json`` (config and summary), ``{name}_log.jsonl`` (per-iteration log) and a
     resumable ``{name}_state.pt`` every ``checkpoint_every`` iterations and on Ctrl-C."""

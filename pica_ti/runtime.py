@@ -5,7 +5,9 @@ The backend and the floating-point precision come from one setting: the argument
 ``cuda``, ``vulkan``) and ``PICA_TI_PRECISION`` (``f32`` default, ``f64`` for gradient
 checks); ``PICA_TI_THREADS`` caps the CPU backend's threads (default: every core), e.g. 1
 for a background job beside another one, where two threads per core run several times
-slower than one. Kernels ask :func:`real` for their float type and call :func:`ensure` first.
+slower than one. ``PICA_TI_CLOTH_LOOPS`` (``parallel`` default, ``serial``) makes the cloth
+energy kernels run their loops on one thread (see :func:`cloth_loops_serial`). Kernels ask
+:func:`real` for their float type and call :func:`ensure` first.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ PRECISIONS = ("f32", "f64")
 ENV_ARCH = "PICA_TI_ARCH"
 ENV_PRECISION = "PICA_TI_PRECISION"
 ENV_THREADS = "PICA_TI_THREADS"
+ENV_CLOTH_LOOPS = "PICA_TI_CLOTH_LOOPS"
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,18 @@ def cpu_threads() -> int | None:
     if not threads.isdigit() or int(threads) < 1:
         raise PicaError(f"${ENV_THREADS} must be a positive integer (CPU threads), got {threads!r}")
     return int(threads)
+
+
+def cloth_loops_serial() -> bool:
+    """Whether the cloth energy kernels (pica_ti/kernels/energy.py) run their loops serially:
+    ``$PICA_TI_CLOTH_LOOPS`` = ``parallel`` (default) or ``serial``; on a GPU always parallel.
+    On this project's 2-core VM each parallel loop costs 150-250 us to dispatch, more than a
+    serial loop over 30k springs takes, so serial loops are faster there at garment sizes
+    (NOTES.md has the figures); on a many-core CPU parallel loops should win."""
+    mode = os.environ.get(ENV_CLOTH_LOOPS, "").strip().lower() or "parallel"
+    if mode not in ("parallel", "serial"):
+        raise PicaError(f"${ENV_CLOTH_LOOPS} must be 'parallel' or 'serial', got {mode!r}")
+    return mode == "serial" and ensure().arch == "cpu"
 
 
 def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig:

@@ -149,3 +149,28 @@ def test_incremental_potential_gradcheck(case):
     E2 = IncrementalPotential.apply(xt, params, K, inputs)
     gx2, gp2 = torch.autograd.grad(E2, (xt, params))
     assert torch.allclose(gp, gp2, rtol=1e-9) and torch.allclose(gx, gx2, rtol=1e-9, atol=1e-9)
+
+
+def test_serial_loops_give_the_parallel_results(case):
+    """PICA_TI_CLOTH_LOOPS=serial compiles the same kernels with one-thread loops: energy
+    terms, gradient, Hessian products and a PCG solve agree with the parallel build (only
+    the order of the float reductions differs)."""
+    m, K, inputs, x = case
+    S = ClothKernels(m, serial=True)
+    assert S.k is not K.k  # a separate build
+    S.set_inputs(inputs)
+    K.set_inputs(inputs)
+    tol = dict(rtol=1e-9, atol=1e-12) if F64 else dict(rtol=2e-4, atol=1e-7)
+    np.testing.assert_allclose(S.energy_terms(x), K.energy_terms(x), **tol)
+    np.testing.assert_allclose(S.gradient(x, free_only=True), K.gradient(x, free_only=True), **tol)
+    p = np.random.default_rng(5).normal(size=x.shape)
+    hp = K.hessian_matvec(p, x)
+    np.testing.assert_allclose(S.hessian_matvec(p, x), hp, rtol=tol["rtol"], atol=tol["rtol"] * np.abs(hp).max())
+    for k in (K, S):
+        k.set_x(x)
+        k._gradient(1)
+        k._hessian()
+        k.pcg(40, 1e-8)
+    dk = K.dx.to_numpy()
+    np.testing.assert_allclose(S.dx.to_numpy(), dk, rtol=1e-6 if F64 else 1e-2, atol=1e-6 * np.abs(dk).max())
+    assert np.abs(dk).max() > 0

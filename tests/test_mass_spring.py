@@ -232,3 +232,14 @@ def test_thread_cap_setting(monkeypatch, value, expected):
             runtime.cpu_threads()
     else:
         assert runtime.cpu_threads() == expected
+
+
+@pytest.mark.parametrize("value,expected", [("", False), ("parallel", False), (" Serial ", True),
+                                            ("threads", PicaError)])
+def test_cloth_loop_setting(monkeypatch, value, expected):
+    monkeypatch.setenv(runtime.ENV_CLOTH_LOOPS, value)
+    if expected is PicaError:
+        with pytest.raises(PicaError, match="PICA_TI_CLOTH_LOOPS must be 'parallel' or 'serial'"):
+            runtime.cloth_loops_serial()
+    else:
+        assert runtime.cloth_loops_serial() is expected

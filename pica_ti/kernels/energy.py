@@ -31,15 +31,20 @@ P_DENSITY, P_STRETCH, P_SHEAR, P_BENDING, P_DT, P_KAPPA, P_EPS, P_EPSU, P_BETA, 
 _BUILT = {}
 
 
-def _kernels():
-    """The kernel namespace for the active precision (built on first use)."""
+def _kernels(serial: bool | None = None):
+    """The kernel namespace for the active precision and loop mode (built on first use);
+    serial: None takes :func:`pica_ti.runtime.cloth_loops_serial`."""
     cfg = runtime.ensure()
-    if cfg.precision not in _BUILT:
-        _BUILT[cfg.precision] = _build(runtime.real())
-    return _BUILT[cfg.precision]
+    serial = runtime.cloth_loops_serial() if serial is None else bool(serial) and cfg.arch == "cpu"
+    key = (cfg.precision, serial)
+    if key not in _BUILT:
+        _BUILT[key] = _build(runtime.real(), serial)
+    return _BUILT[key]
 
 
-def _build(real):  # noqa: C901 - one closure holding the kernels of one precision
+def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels of one precision
+    # serial: every top-level loop runs on one thread (ti.loop_config before each), see
+    # runtime.cloth_loops_serial
     vec3 = ti.types.vector(3, real)
     mat3 = ti.types.matrix(3, 3, real)
     Vf = ti.types.ndarray(dtype=vec3, ndim=1)
@@ -94,6 +99,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
         for k in ti.static(range(8)):
             acc[k][None] = 0.0
         dt = par[P_DT]
+        ti.loop_config(serialize=serial)
         for v in range(n):
             m = par[P_DENSITY] * mass[v]
             xv = x[v]
@@ -110,6 +116,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 if s < eu:
                     f0 = s * s / (2.0 * eu)
                 acc[7][None] += ti.cast(par[P_WFR] * par[P_MU] * clam[v] * f0, ti.f64)
+        ti.loop_config(serialize=serial)
         for e in range(ns):
             i, j = spr[e][0], spr[e][1]
             k = spring_k(par[P_STRETCH], par[P_SHEAR], spr_kind[e], spr_k[e])
@@ -123,6 +130,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 acc[5][None] += ti.cast(par[P_BETA] / (2.0 * dt) * k * rel.dot(u) ** 2, ti.f64)
             else:
                 acc[3][None] += en
+        ti.loop_config(serialize=serial)
         for h in range(nh):
             th, ga, gb, gc, gd = hinge_geom(x, hin[h])
             acc[4][None] += ti.cast(0.5 * par[P_BENDING] * hin_k[h] * (th - hin_rest[h]) ** 2, ti.f64)
@@ -133,6 +141,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                  vslot: If, slot_v: Vf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf,
                  grad: Vf):
         dt = par[P_DT]
+        ti.loop_config(serialize=serial)
         for e in range(ns):
             i, j = spr[e][0], spr[e][1]
             k = spring_k(par[P_STRETCH], par[P_SHEAR], spr_kind[e], spr_k[e])
@@ -146,6 +155,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 g += par[P_BETA] / dt * k * rel.dot(u) * u
             slot_v[2 * e] = g
             slot_v[2 * e + 1] = -g
+        ti.loop_config(serialize=serial)
         for h in range(nh):
             th, ga, gb, gc, gd = hinge_geom(x, hin[h])
             c = par[P_BENDING] * hin_k[h] * (th - hin_rest[h])
@@ -154,6 +164,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
             slot_v[base + 1] = c * gb
             slot_v[base + 2] = c * gc
             slot_v[base + 3] = c * gd
+        ti.loop_config(serialize=serial)
         for v in range(n):
             m = par[P_DENSITY] * mass[v]
             xv = x[v]
@@ -178,6 +189,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 hc: Sf, D: Mf, Pinv: Mf, x: Vf, xt: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf):
         dt = par[P_DT]
         I3 = ti.Matrix.identity(real, 3)
+        ti.loop_config(serialize=serial)
         for e in range(ns):
             i, j = spr[e][0], spr[e][1]
             k = spring_k(par[P_STRETCH], par[P_SHEAR], spr_kind[e], spr_k[e])
@@ -193,6 +205,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
             Hs[e] = H
             slot_m[2 * e] = H
             slot_m[2 * e + 1] = H
+        ti.loop_config(serialize=serial)
         for h in range(nh):
             th, ga, gb, gc, gd = hinge_geom(x, hin[h])
             c = par[P_BENDING] * hin_k[h]
@@ -206,6 +219,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
             slot_m[base + 1] = c * gb.outer_product(gb)
             slot_m[base + 2] = c * gc.outer_product(gc)
             slot_m[base + 3] = c * gd.outer_product(gd)
+        ti.loop_config(serialize=serial)
         for v in range(n):
             m = par[P_DENSITY] * mass[v]
             Dv = par[P_WIN] * m / (dt * dt) * I3
@@ -233,10 +247,12 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                hc: ti.template(), pinned: ti.template(), vptr: ti.template(), vslot: ti.template(),
                slot_v: ti.template(), D: ti.template(), p: ti.template(), y: ti.template()):
         """y = H p over the element slots; red[0] = p . y."""
+        ti.loop_config(serialize=serial)
         for e in range(ns):
             s = Hs[e] @ (p[spr[e][0]] - p[spr[e][1]])
             slot_v[2 * e] = s
             slot_v[2 * e + 1] = -s
+        ti.loop_config(serialize=serial)
         for h in range(nh):
             ids = hin[h]
             c = hc[h] * (hg[4 * h].dot(p[ids[0]]) + hg[4 * h + 1].dot(p[ids[1]])
@@ -245,6 +261,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
             for w in ti.static(range(4)):
                 slot_v[base + w] = c * hg[4 * h + w]
         red[0][None] = 0.0
+        ti.loop_config(serialize=serial)
         for v in range(n):
             out = D[v] @ p[v]
             for k in range(vptr[v], vptr[v + 1]):
@@ -264,6 +281,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
         """r = -grad, z = Pinv r, p = z, dx = 0; red[1] = r.z, red[2] = r.r."""
         red[1][None] = 0.0
         red[2][None] = 0.0
+        ti.loop_config(serialize=serial)
         for v in range(n):
             rv = -grad[v]
             zv = Pinv[v] @ rv
@@ -289,6 +307,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 cg[2] = 1.0
             red[1][None] = 0.0
             red[2][None] = 0.0
+            ti.loop_config(serialize=serial)
             for v in range(n):
                 dx[v] += ti.cast(alpha, real) * p[v]
                 rv = r[v] - ti.cast(alpha, real) * Ap[v]
@@ -304,21 +323,25 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                 elif cg[0] > 0.0:
                     beta = red[1][None] / cg[0]
                     cg[0] = red[1][None]
+            ti.loop_config(serialize=serial)
             for v in range(n):
                 p[v] = z[v] + ti.cast(beta, real) * p[v]
 
     @ti.kernel
     def trial(n: ti.i32, alpha: ti.f64, x0: Vf, dx: Vf, x: Vf):
+        ti.loop_config(serialize=serial)
         for v in range(n):
             x[v] = x0[v] + ti.cast(alpha, real) * dx[v]
 
     @ti.kernel
     def copy(n: ti.i32, src: Vf, dst: Vf):
+        ti.loop_config(serialize=serial)
         for v in range(n):
             dst[v] = src[v]
 
     @ti.kernel
     def pin(n: ti.i32, pinned: If, target: Vf, x: Vf):
+        ti.loop_config(serialize=serial)
         for v in range(n):
             if pinned[v] != 0:
                 x[v] = target[v]
@@ -328,6 +351,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
         """red[0] = grad . dx, red[3] = max |dx|."""
         red[0][None] = 0.0
         red[3][None] = 0.0
+        ti.loop_config(serialize=serial)
         for v in range(n):
             red[0][None] += ti.cast(grad[v].dot(dx[v]), ti.f64)
             ti.atomic_max(red[3][None], ti.cast(dx[v].norm(), ti.f64))
@@ -336,6 +360,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
     def assemble(A: ti.types.sparse_matrix_builder(), ns: ti.i32, nh: ti.i32, n: ti.i32, spr: I2, Hs: Mf,
                  hin: I4, hg: Vf, hc: Sf, pinned: If, D: Mf):
         """Triplets of the PSD Hessian on the free DOFs (identity rows for pinned ones)."""
+        ti.loop_config(serialize=serial)
         for e in range(ns):
             i, j = spr[e][0], spr[e][1]
             wi = 1.0 - pinned[i]
@@ -347,6 +372,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                     A[3 * j + r, 3 * j + c] += wj * H[r, c]
                     A[3 * i + r, 3 * j + c] += -wi * wj * H[r, c]
                     A[3 * j + r, 3 * i + c] += -wi * wj * H[r, c]
+        ti.loop_config(serialize=serial)
         for h in range(nh):
             ids = hin[h]
             for a in ti.static(range(4)):
@@ -357,6 +383,7 @@ def _build(real):  # noqa: C901 - one closure holding the kernels of one precisi
                     for r in ti.static(range(3)):
                         for c in ti.static(range(3)):
                             A[3 * ids[a] + r, 3 * ids[b] + c] += w * ga[r] * gb[c]
+        ti.loop_config(serialize=serial)
         for v in range(n):
             p = ti.cast(pinned[v], real)
             for r in ti.static(range(3)):
@@ -381,11 +408,12 @@ def _slots(model) -> tuple[np.ndarray, np.ndarray]:
 class ClothKernels:
     """Taichi state of one garment: topology, step inputs, solver buffers (ndarrays).
 
-    Build once per garment and reuse every step; kernels are shared by all garments."""
+    Build once per garment and reuse every step; kernels are shared by all garments.
+    serial: run the kernels' loops on one thread (None: the runtime setting)."""
 
-    def __init__(self, model):
+    def __init__(self, model, serial: bool | None = None):
         cfg = runtime.ensure()
-        self.k = _kernels()
+        self.k = _kernels(serial)
         self.np_real = cfg.numpy_dtype
         real = runtime.real()
         self.model = model

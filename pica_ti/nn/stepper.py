@@ -156,8 +156,8 @@ class NeuralStepper(Stepper):
     iterations of the classical solver (one contact pass, CG capped at ``refine_cg``: the
     work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both;
     coarse: clusters of the Galerkin correction applied to the network's answer (0: off;
-    see :mod:`pica_ti.coarse`), coarse_iters: its Newton steps; smooth: 0 (one frictionless
-    coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`);
+    see :mod:`pica_ti.coarse`), coarse_iters: its Newton steps when smooth = 0; smooth: 0 (one
+    frictionless coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`);
     sweeps: its smoothing sweeps, each followed by a coarse step (default 2); use_network:
     False replaces the network's answer by its base (the inertial guess plus one Jacobi step),
     the ablation compare.py reports as ``jacobi+cycle``."""

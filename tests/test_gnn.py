@@ -250,6 +250,20 @@ def test_cycle_loss_fine_tuning_from_a_checkpoint_needs_less_correction(tmp_path
         Trainer(TrainConfig(**base, loss="l2"), pool, [])
 
 
+def test_training_defaults_are_the_default_checkpoints_settings():
+    """tools/train_gnn.py without options retrains the default checkpoint: every setting its
+    .json records equals TrainConfig's default, except the run's time budget and threads."""
+    import json
+
+    from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
+    from pica_ti.nn.train import TrainConfig
+
+    saved = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["train_config"]
+    now = TrainConfig().to_json()
+    differ = {k: (saved[k], now.get(k)) for k in saved if saved[k] != now.get(k)}
+    assert set(differ) == {"minutes", "threads"}, differ
+
+
 def test_pool_specs_jitter_the_training_motions_only_when_asked():
     """motion_jitter 0 keeps the committed pool's specs (no parameters drawn); 0.3 draws each
     training motion's parameters within 30% of their defaults and bounds, and the motion

@@ -223,23 +223,21 @@ def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     assert not bc.contacts(near, body, body, s, free).active.any() and bc.grown == 0
 
 
-@pytest.mark.parametrize("value,expected", [("", None), ("1", 1), (" 2 ", 2), ("0", PicaError), ("two", PicaError),
-                                            ("-1", PicaError)])
-def test_thread_cap_setting(monkeypatch, value, expected):
-    monkeypatch.setenv(runtime.ENV_THREADS, value)
-    if expected is PicaError:
-        with pytest.raises(PicaError, match="PICA_TI_THREADS must be a positive integer"):
-            runtime.cpu_threads()
+@pytest.mark.parametrize("env,read,value,expected", [
+    ("ENV_THREADS", "cpu_threads", "", None), ("ENV_THREADS", "cpu_threads", "1", 1),
+    ("ENV_THREADS", "cpu_threads", " 2 ", 2), ("ENV_THREADS", "cpu_threads", "0", "PICA_TI_THREADS must be a positive"),
+    ("ENV_THREADS", "cpu_threads", "two", "PICA_TI_THREADS must be a positive"),
+    ("ENV_THREADS", "cpu_threads", "-1", "PICA_TI_THREADS must be a positive"),
+    ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "", False), ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "parallel", False),
+    ("ENV_CLOTH_LOOPS", "cloth_loops_serial", " Serial ", True),
+    ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "threads", "PICA_TI_CLOTH_LOOPS must be 'parallel' or 'serial'")])
+def test_runtime_environment_settings(monkeypatch, env, read, value, expected):
+    """The CPU thread cap and the cloth loop mode read from the environment; a bad value is
+    a PicaError naming the variable (``expected`` a string: the message)."""
+    monkeypatch.setenv(getattr(runtime, env), value)
+    if isinstance(expected, str):
+        with pytest.raises(PicaError, match=expected):
+            getattr(runtime, read)()
     else:
-        assert runtime.cpu_threads() == expected
-
-
-@pytest.mark.parametrize("value,expected", [("", False), ("parallel", False), (" Serial ", True),
-                                            ("threads", PicaError)])
-def test_cloth_loop_setting(monkeypatch, value, expected):
-    monkeypatch.setenv(runtime.ENV_CLOTH_LOOPS, value)
-    if expected is PicaError:
-        with pytest.raises(PicaError, match="PICA_TI_CLOTH_LOOPS must be 'parallel' or 'serial'"):
-            runtime.cloth_loops_serial()
-    else:
-        assert runtime.cloth_loops_serial() is expected
+        got = getattr(runtime, read)()
+        assert got == expected and type(got) is type(expected)

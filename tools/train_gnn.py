@@ -45,6 +45,7 @@ def main(argv=None) -> int:
                          "correction's descent from the network's answer")
     ap.add_argument("--correct-clusters", type=int, default=d.correct_clusters, help="clusters of that correction")
     ap.add_argument("--correct-smooth", type=int, default=d.correct_smooth, help="its Jacobi smoothing steps")
+    ap.add_argument("--correct-sweeps", type=int, default=d.correct_sweeps, help="its smoothing sweeps")
     ap.add_argument("--threads", type=int, default=None, help="torch threads")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/NAME_state.pt")
     ap.add_argument("--quiet", action="store_true")
@@ -53,7 +54,7 @@ def main(argv=None) -> int:
                       levels=a.levels, sequences=a.sequences, frames=a.frames, lr=a.lr, lr_final=a.lr_final,
                       collision_w0=a.collision_w0, max_rollout=a.max_rollout, threads=a.threads, init=a.init,
                       loss=a.loss, correct_clusters=a.correct_clusters, motion_jitter=a.motion_jitter,
-                      correct_smooth=a.correct_smooth)
+                      correct_smooth=a.correct_smooth, correct_sweeps=a.correct_sweeps)
     try:
         tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name)
     except PicaError as exc:

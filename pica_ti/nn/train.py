@@ -74,10 +74,12 @@ class TrainConfig:
     init: str | None = None
     # "energy": the incremental potential at the network's answer (HOOD's loss); "cycle": the
     # squared length of the energy-descent step that the stepper's two-grid correction
-    # (correct_clusters, correct_smooth) takes from the network's answer (see train_iteration)
+    # (correct_clusters, correct_smooth, correct_sweeps) takes from the network's answer (see
+    # train_iteration)
     loss: str = "energy"
     correct_clusters: int = 128
     correct_smooth: int = 3
+    correct_sweeps: int = 2
 
     def check(self) -> None:
         """PicaError naming the setting that is out of its range."""
@@ -319,11 +321,7 @@ class Trainer:
                 # mass-weighted mean squared length of that descent (mm^2): zero only where the
                 # answer needs no correction. Unlike the energy, it weighs the soft, smooth modes
                 # (the whole skirt lagging) like the stiff ones, and its fixed point is a minimum.
-                from .stepper import correct
-
-                x0 = x_new.detach().numpy().astype(np.float64)
-                x1 = correct(seq.model, cache, prob.inputs, x0, self.cfg.correct_clusters, 1, self.cfg.correct_smooth,
-                             friction_from=prob.x_pred)
+                x1 = self.corrected(seq, cache, prob, x_new.detach().numpy().astype(np.float64))
                 wm = torch.from_numpy(cache.masses * ~seq.model.pinned)
                 d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
                 loss = (wm * d2).sum() / wm.sum() / 1e-6
@@ -357,11 +355,17 @@ class Trainer:
         return float(np.mean(out))
 
     @torch.no_grad()
+    def corrected(self, seq, cache, prob, x: np.ndarray) -> np.ndarray:
+        """The stepper's correction (:func:`pica_ti.nn.stepper.correct`, friction lagged from
+        the network's base as the stepper does) applied to a network answer x (N,3) m."""
+        from .stepper import correct
+
+        return correct(seq.model, cache, prob.inputs, x, self.cfg.correct_clusters, 1, self.cfg.correct_smooth,
+                       self.cfg.correct_sweeps, friction_from=prob.x_pred)
+
     def validate(self, max_states: int = 12) -> dict:
         """Mean one-step error (mm) against the pool's classical next states, held-out motions:
         the network's answer, and (loss "cycle") that answer after the two-grid correction."""
-        from .stepper import correct
-
         errs, cyc = [], []
         for seq in self.val_pool:
             cache = self.cache(seq)
@@ -371,8 +375,7 @@ class Trainer:
                 x_new = x_new.numpy()
                 errs.append(np.linalg.norm(x_new - seq.x[t + 1], axis=1).mean() * 1000)
                 if self.cfg.loss == "cycle":
-                    x1 = correct(seq.model, cache, prob.inputs, x_new, self.cfg.correct_clusters, 1,
-                                 self.cfg.correct_smooth, friction_from=prob.x_pred)
+                    x1 = self.corrected(seq, cache, prob, x_new)
                     cyc.append(np.linalg.norm(x1 - seq.x[t + 1], axis=1).mean() * 1000)
         out = {"val_step_err_mm": float(np.mean(errs)) if errs else float("nan")}
         if cyc:

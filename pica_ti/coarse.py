@@ -21,7 +21,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from . import mesh_ops
+from . import mesh_ops, runtime
 from .energy import StepInputs
 
 
@@ -51,73 +51,88 @@ def cluster_labels(rest: np.ndarray, faces: np.ndarray, pinned: np.ndarray, coun
 
 
 class _GalerkinPlan:
-    """P^T H P as sparse products with a fixed pattern, built once per (garment, clustering).
+    """P^T H P as one fixed sparse map from element values, built once per (garment, clustering).
 
-    H is a sum of element terms, so P^T H P = S B S^T + W diag(c) W^T + Q D Q^T: springs
-    (S: 3C x 3M, +I at the cluster of a free end i and -I at that of a free end j, B the
-    3x3 spring blocks), hinges (each a rank-one term c g g^T; W: 3C x M holds P^T g) and the
-    per-vertex diagonal blocks D (Q: 3C x 3F, I at each free vertex's cluster). A spring
-    inside one cluster, or a hinge with all four vertices in one, does not deform under that
-    cluster's translation (its blocks cancel; a dihedral angle's gradient sums to zero), so
-    only the elements that span clusters enter (at 4879 vertices and 128 clusters: 7.5k of
-    15k springs, 5.5k of 14k hinges)."""
+    H is a sum of element terms, so P^T H P is a sum of their blocks moved to cluster rows and
+    columns: a spring block B between free ends in clusters a and b adds B at (a, a) and
+    (b, b) and -B at (a, b) and (b, a); a hinge's rank-one term c g g^T adds its 3x3 block
+    (k, l) at (cluster of vertex k, cluster of vertex l); a vertex's diagonal block D adds at
+    (its cluster, its cluster). Pinned ends (label -1) drop out. A Taichi kernel writes every
+    value once (``galerkin_values``) and one sparse product ``A @ values`` sums them, so no
+    atomics and no per-step sparse-sparse products. A spring inside one cluster, or a hinge
+    with all four vertices in one, does not deform under that cluster's translation (its
+    blocks cancel; a dihedral angle's gradient sums to zero), so only the elements that span
+    clusters enter (at 4879 vertices and 128 clusters: 7.5k of 15k springs, 5.5k of 14k
+    hinges)."""
 
     def __init__(self, model, labels: np.ndarray, C: int):
-        self.C = n = C
-        n3 = 3 * n
-        k3 = np.arange(3)
+        import taichi as ti
+
+        self.C = C
+        n3 = 3 * C
+        r3 = np.arange(3)
+        rows, cols = [], []  # (flat index into the 3C x 3C matrix, index into the values)
         spr = np.concatenate([model.edges, model.shear]).astype(np.int64).reshape(-1, 2)
         li, lj = labels[spr[:, 0]], labels[spr[:, 1]]
         self.spr = np.flatnonzero(li != lj)  # includes springs to a pinned vertex (label -1)
-        M = len(self.spr)
-        rows, cols, vals = [], [], []
-        for lab, sign in ((li[self.spr], 1.0), (lj[self.spr], -1.0)):
-            ok = lab >= 0
-            m = np.flatnonzero(ok)
-            rows.append((3 * lab[m, None] + k3).ravel())
-            cols.append((3 * m[:, None] + k3).ravel())
-            vals.append(np.full(3 * len(m), sign))
-        self.S = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n3, 3 * M))
-        self.n_spr = len(spr)
-        H = len(model.hinges)
-        self.n_hin = H
-        if H:
+        la, lb = li[self.spr], lj[self.spr]
+        val = 9 * np.arange(len(self.spr))[:, None, None] + 3 * r3[None, :, None] + r3[None, None, :]  # (M,3,3)
+        for ra, cb, sign_ok in ((la, la, la >= 0), (lb, lb, lb >= 0), (la, lb, (la >= 0) & (lb >= 0)),
+                                (lb, la, (la >= 0) & (lb >= 0))):
+            q = np.flatnonzero(sign_ok)
+            R = 3 * ra[q, None, None] + r3[None, :, None]
+            Cc = 3 * cb[q, None, None] + r3[None, None, :]
+            rows.append((R * n3 + Cc).ravel())
+            cols.append(val[q].ravel())
+        signs = [np.ones(len(rows[0]) + len(rows[1])), -np.ones(len(rows[2]) + len(rows[3]))]
+        off = 9 * len(self.spr)
+        self.hin = np.zeros(0, np.int64)
+        if len(model.hinges):
             lab = labels[np.asarray(model.hinges, np.int64)]
             self.hin = np.flatnonzero((lab != lab[:, :1]).any(1))
-            lh = lab[self.hin]
-            self.h_ok = np.repeat(lh >= 0, 3, 1)  # (Mh, 12): entries of free vertices
-            r = (3 * lh[:, :, None] + k3).reshape(len(lh), 12)
-            c = np.repeat(np.arange(len(lh)), 12).reshape(len(lh), 12)
-            self.h_rows, self.h_cols = r[self.h_ok], c[self.h_ok]
+            lh = lab[self.hin]  # (Mh, 4)
+            k12 = np.arange(12)
+            lv = lh[:, k12 // 3]  # (Mh, 12): cluster of each gradient entry's vertex
+            R = 3 * lv + (k12 % 3)
+            ok = (lv[:, :, None] >= 0) & (lv[:, None, :] >= 0)
+            flat = R[:, :, None] * n3 + R[:, None, :]
+            val = off + 144 * np.arange(len(self.hin))[:, None, None] + 12 * k12[:, None] + k12[None, :]
+            rows.append(flat[ok])
+            cols.append(val[ok])
+            signs.append(np.ones(int(ok.sum())))
+        off2 = off + 144 * len(self.hin)
         self.free = np.flatnonzero(labels >= 0)
-        F = len(self.free)
-        self.Q = csr_matrix((np.ones(3 * F), ((3 * labels[self.free, None] + k3).ravel(), np.arange(3 * F))),
-                            shape=(n3, 3 * F))
-
-    @staticmethod
-    def _blockdiag(blocks: np.ndarray):
-        from scipy.sparse import bsr_matrix
-
-        m = len(blocks)
-        return bsr_matrix((blocks, np.arange(m), np.arange(m + 1)), shape=(3 * m, 3 * m))
+        lf = labels[self.free]
+        R = 3 * lf[:, None, None] + r3[None, :, None]
+        Cc = 3 * lf[:, None, None] + r3[None, None, :]
+        rows.append((R * n3 + Cc).ravel())
+        cols.append((off2 + 9 * np.arange(len(self.free))[:, None, None] + 3 * r3[None, :, None]
+                     + r3[None, None, :]).ravel())
+        signs.append(np.ones(9 * len(self.free)))
+        self.n_values = off2 + 9 * len(self.free)
+        self.A = csr_matrix((np.concatenate(signs), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(n3 * n3, self.n_values))
+        nd = lambda a: _ndarray(ti.i32, np.asarray(a, np.int32))  # noqa: E731
+        self._spr, self._hin, self._free = nd(self.spr), nd(self.hin), nd(self.free)
+        self._out = ti.ndarray(runtime.real(), shape=max(self.n_values, 1))
 
     def assemble(self, K) -> np.ndarray:
         """P^T H P (3C, 3C) from the Hessian blocks the kernels hold (after ``K._hessian()``)."""
-        from scipy.sparse import diags
-
+        K.k["galerkin_values"](len(self.spr), len(self.hin), len(self.free), self._spr, self._hin, self._free,
+                               K.Hs, K.hg, K.hc, K.D, self._out)
+        values = self._out.to_numpy()[: self.n_values].astype(np.float64)
         n3 = 3 * self.C
-        out = np.zeros((n3, n3))
-        if self.n_spr and len(self.spr):
-            B = K.Hs.to_numpy().astype(np.float64)[: self.n_spr][self.spr]
-            out += (self.S @ self._blockdiag(B) @ self.S.T).toarray()
-        if self.n_hin and len(self.hin):
-            hg = K.hg.to_numpy().astype(np.float64)[: 4 * self.n_hin].reshape(self.n_hin, 12)[self.hin]
-            hc = K.hc.to_numpy().astype(np.float64)[: self.n_hin][self.hin]
-            W = csr_matrix((hg[self.h_ok], (self.h_rows, self.h_cols)), shape=(n3, len(self.hin)))
-            out += (W @ diags(hc) @ W.T).toarray()
-        D = K.D.to_numpy().astype(np.float64)[self.free]
-        out += (self.Q @ self._blockdiag(D) @ self.Q.T).toarray()
-        return out
+        return (self.A @ values).reshape(n3, n3)
+
+
+def _ndarray(dtype, data: np.ndarray):
+    """A Taichi ndarray holding ``data`` (at least one element, so empty selections work)."""
+    import taichi as ti
+
+    out = ti.ndarray(dtype, shape=max(len(data), 1))
+    if len(data):
+        out.from_numpy(np.ascontiguousarray(data))
+    return out
 
 
 def _plan(K, model, labels: np.ndarray, C: int) -> _GalerkinPlan:
@@ -134,10 +149,15 @@ def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.nd
     """``x`` (N,3) m after ``iterations`` Galerkin Newton steps over the clusters ``labels``
     (N,) (see :func:`cluster_labels`) on the energy of ``inputs``; K: the garment's
     ClothKernels. Each step only lowers the energy (or leaves x unchanged)."""
+    K.set_inputs(inputs)
+    return _coarse_steps(K, model, x, labels, iterations)
+
+
+def _coarse_steps(K, model, x: np.ndarray, labels: np.ndarray, iterations: int) -> np.ndarray:
+    """coarse_correction on the inputs K already holds."""
     C = int(labels.max()) + 1
     if C < 1:
         return x
-    K.set_inputs(inputs)
     x = x.copy()
     moving = labels >= 0
     for _ in range(iterations):
@@ -155,7 +175,7 @@ def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.nd
             break
         step = np.zeros_like(x)
         step[moving] = d.reshape(C, 3)[labels[moving]]
-        E0 = K.energy(x)
+        E0 = K.energy()  # x is still loaded (the gradient set it)
         alpha, moved = 1.0, False
         for _ in range(12):
             xn = x + alpha * step
@@ -178,11 +198,12 @@ def two_grid_cycle(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarr
     Each coarse step assembles and factors its own Hessian: reusing the first step's factor
     saved about 13 ms per step at 5k vertices but cost accuracy (held-out run, two sweeps
     after the network: 2.52 -> 3.10 mm)."""
-    x = coarse_correction(K, model, inputs, x, labels)
+    K.set_inputs(inputs)  # once: every stage below evaluates the same energy
+    x = _coarse_steps(K, model, x, labels, 1)
     if smooth:
         for _ in range(sweeps):
-            x = jacobi_smooth(K, inputs, x, smooth)
-            x = coarse_correction(K, model, inputs, x, labels)
+            x = _smooth_steps(K, x, smooth)
+            x = _coarse_steps(K, model, x, labels, 1)
     return x
 
 
@@ -192,22 +213,34 @@ def jacobi_smooth(K, inputs: StepInputs, x: np.ndarray, steps: int) -> np.ndarra
     drops: the smoother of a two-grid cycle, it damps the fine-scale error the coarse step
     cannot represent."""
     K.set_inputs(inputs)
-    x = x.copy()
-    E0 = K.energy(x) if steps else 0.0
+    return _smooth_steps(K, x, steps)
+
+
+def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
+    """jacobi_smooth on the inputs K already holds. The steps run on the kernels' buffers
+    (direction, slope, trial point and its energy without a host round trip); the result
+    is ``x`` plus the accumulated displacement, so rows that never move (pins) keep their
+    exact values whatever the kernels' precision."""
+    if not steps:
+        return x.copy()
+    K.set_x(x)
+    x_in = K.get_x()  # x as the kernels hold it
+    E0 = K.energy()
     for _ in range(steps):
-        d = K.jacobi_step(x)
-        g = K.grad.to_numpy().astype(np.float64)  # the free-only gradient jacobi_step just took
-        slope = float(np.sum(g * d))
+        K._gradient(1)
+        slope = K._jacobi_dir()
         if not slope < 0:
             break
+        K.save_x0()
         alpha, moved = 1.0, False
         for _ in range(8):
-            xn = x + alpha * d
-            E = K.energy(xn)
+            K.trial(alpha)
+            E = K.energy()
             if E <= E0 + 1e-4 * alpha * slope:
-                x, E0, moved = xn, E, True
+                E0, moved = E, True
                 break
             alpha *= 0.5
         if not moved:
+            K.trial(0.0)  # back to the last accepted point
             break
-    return x
+    return x + (K.get_x() - x_in)

@@ -117,6 +117,33 @@ def test_hessian_product_is_exact_where_nothing_is_projected(case):
     K.set_inputs(inputs)
 
 
+def test_jacobi_step_is_the_block_diagonal_newton_step_of_the_hessian(case):
+    """The fused Jacobi kernel (diagonal blocks only) against the 3x3 diagonal blocks of the
+    full PSD Hessian read column by column through its matrix-free product: -B_v^-1 g_v per
+    free vertex, zero at pins."""
+    m, K, inputs, x = case
+    K.set_inputs(inputs)
+    d = K.jacobi_step(x)
+    g = K.gradient(x, free_only=True)
+    n = m.num_vertices
+    ref = np.zeros((n, 3))
+    blocks = np.zeros((n, 3, 3))
+    for v in range(n):
+        for k in range(3):
+            e = np.zeros((n, 3))
+            e[v, k] = 1.0
+            blocks[v, :, k] = K.hessian_matvec(e, x)[v]
+    K.gradient(x, free_only=True)  # hessian_matvec left its own buffers: reload the gradient
+    for v in np.flatnonzero(~m.pinned):
+        B = blocks[v] + 1e-9 * (np.trace(blocks[v]) / 3 + 1e-12) * np.eye(3)
+        ref[v] = -np.linalg.solve(B, g[v])
+    tol = 1e-9 if F64 else 1e-3
+    np.testing.assert_allclose(d, ref, rtol=tol, atol=tol * np.abs(ref).max())
+    assert np.abs(d[~m.pinned]).min() > 0 and (d[m.pinned] == 0).all()
+    # the slope it reports is g . d
+    np.testing.assert_allclose(K._jacobi_dir(), float(np.sum(g * d)), rtol=tol)
+
+
 def test_single_spring_analytic():
     v = np.array([[0.0, 1.0, 0.0], [0.1, 1.0, 0.0], [0.0, 1.0, 0.1]])
     m = ClothModel.from_mesh("tri", v, np.array([[0, 2, 1]]), [], material=Material(density=1.0, stretch=10.0,

@@ -183,25 +183,59 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 g = ti.Vector.zero(real, 3)
             grad[v] = g
 
+    @ti.func
+    def spring_block(e, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(), spr_kind: ti.template(), x: ti.template(), xt: ti.template()):
+        """The PSD 3x3 Hessian block of spring e (stretch/shear projected, plus damping)."""
+        I3 = ti.Matrix.identity(real, 3)
+        i, j = spr[e][0], spr[e][1]
+        k = spring_k(par[P_STRETCH], par[P_SHEAR], spr_kind[e], spr_k[e])
+        d = x[i] - x[j]
+        l = d.norm()
+        u = d / l
+        uu = u.outer_product(u)
+        H = k * (uu + ti.max(1.0 - spr_L[e] / l, 0.0) * (I3 - uu))
+        if spr_kind[e] == 0:
+            d0 = xt[i] - xt[j]
+            ut = d0 / d0.norm()
+            H += par[P_BETA] / par[P_DT] * k * ut.outer_product(ut)
+        return H
+
+    @ti.func
+    def vertex_block(v, par: ti.template(), mass: ti.template(), x: ti.template(), xt: ti.template(), cp: ti.template(), cn: ti.template(), cw: ti.template(), cact: ti.template(),
+                     clam: ti.template()):
+        """The per-vertex 3x3 block: inertia, contact penalty, friction."""
+        I3 = ti.Matrix.identity(real, 3)
+        dt = par[P_DT]
+        m = par[P_DENSITY] * mass[v]
+        Dv = par[P_WIN] * m / (dt * dt) * I3
+        if cact[v] != 0:
+            nv = cn[v]
+            nn = nv.outer_product(nv)
+            viol = ti.max(par[P_EPS] - (x[v] - cp[v]).dot(nv), 0.0)
+            Dv += 6.0 * par[P_KAPPA] * viol * nn
+            slip = (x[v] - xt[v]) - cw[v]
+            st = slip - slip.dot(nv) * nv
+            Dv += par[P_WFR] * par[P_MU] * clam[v] * huber_d(st.norm(), par[P_EPSU]) * (I3 - nn)
+        return Dv
+
+    @ti.func
+    def block_inverse(B, pinned_v):
+        """The block-Jacobi preconditioner block (zero for a pinned vertex)."""
+        I3 = ti.Matrix.identity(real, 3)
+        out = ti.Matrix.zero(real, 3, 3)
+        if pinned_v == 0:
+            # a tiny diagonal shift keeps the block invertible where the energy is flat
+            tr = B.trace() / 3.0 + 1e-12
+            out = (B + 1e-9 * tr * I3).inverse()
+        return out
+
     @ti.kernel
     def hessian(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
                 hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, Hs: Mf, hg: Vf,
                 hc: Sf, D: Mf, Pinv: Mf, x: Vf, xt: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf):
-        dt = par[P_DT]
-        I3 = ti.Matrix.identity(real, 3)
         ti.loop_config(serialize=serial)
         for e in range(ns):
-            i, j = spr[e][0], spr[e][1]
-            k = spring_k(par[P_STRETCH], par[P_SHEAR], spr_kind[e], spr_k[e])
-            d = x[i] - x[j]
-            l = d.norm()
-            u = d / l
-            uu = u.outer_product(u)
-            H = k * (uu + ti.max(1.0 - spr_L[e] / l, 0.0) * (I3 - uu))
-            if spr_kind[e] == 0:
-                d0 = xt[i] - xt[j]
-                ut = d0 / d0.norm()
-                H += par[P_BETA] / dt * k * ut.outer_product(ut)
+            H = spring_block(e, par, spr, spr_L, spr_k, spr_kind, x, xt)
             Hs[e] = H
             slot_m[2 * e] = H
             slot_m[2 * e + 1] = H
@@ -221,26 +255,76 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             slot_m[base + 3] = c * gd.outer_product(gd)
         ti.loop_config(serialize=serial)
         for v in range(n):
-            m = par[P_DENSITY] * mass[v]
-            Dv = par[P_WIN] * m / (dt * dt) * I3
-            if cact[v] != 0:
-                nv = cn[v]
-                nn = nv.outer_product(nv)
-                viol = ti.max(par[P_EPS] - (x[v] - cp[v]).dot(nv), 0.0)
-                Dv += 6.0 * par[P_KAPPA] * viol * nn
-                slip = (x[v] - xt[v]) - cw[v]
-                st = slip - slip.dot(nv) * nv
-                Dv += par[P_WFR] * par[P_MU] * clam[v] * huber_d(st.norm(), par[P_EPSU]) * (I3 - nn)
+            Dv = vertex_block(v, par, mass, x, xt, cp, cn, cw, cact, clam)
             D[v] = Dv
             B = Dv
             for k in range(vptr[v], vptr[v + 1]):
                 B += slot_m[vslot[k]]
-            if pinned[v] != 0:
-                Pinv[v] = ti.Matrix.zero(real, 3, 3)
-            else:
-                # a tiny diagonal shift keeps the block invertible where the energy is flat
-                tr = B.trace() / 3.0 + 1e-12
-                Pinv[v] = (B + 1e-9 * tr * I3).inverse()
+            Pinv[v] = block_inverse(B, pinned[v])
+
+    @ti.kernel
+    def jacobi_dir(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
+                   hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, x: Vf, xt: Vf,
+                   cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, dx: Vf):
+        """dx = -Pinv grad from the diagonal blocks alone (what ``hessian`` gives Pinv, without
+        writing the off-diagonal data); red[0] = grad . dx, red[3] = max |dx|."""
+        ti.loop_config(serialize=serial)
+        for e in range(ns):
+            H = spring_block(e, par, spr, spr_L, spr_k, spr_kind, x, xt)
+            slot_m[2 * e] = H
+            slot_m[2 * e + 1] = H
+        ti.loop_config(serialize=serial)
+        for h in range(nh):
+            th, ga, gb, gc, gd = hinge_geom(x, hin[h])
+            c = par[P_BENDING] * hin_k[h]
+            base = 2 * ns + 4 * h
+            slot_m[base] = c * ga.outer_product(ga)
+            slot_m[base + 1] = c * gb.outer_product(gb)
+            slot_m[base + 2] = c * gc.outer_product(gc)
+            slot_m[base + 3] = c * gd.outer_product(gd)
+        red[0][None] = 0.0
+        red[3][None] = 0.0
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            B = vertex_block(v, par, mass, x, xt, cp, cn, cw, cact, clam)
+            for k in range(vptr[v], vptr[v + 1]):
+                B += slot_m[vslot[k]]
+            d = -(block_inverse(B, pinned[v]) @ grad[v])
+            dx[v] = d
+            red[0][None] += ti.cast(grad[v].dot(d), ti.f64)
+            ti.atomic_max(red[3][None], ti.cast(d.norm(), ti.f64))
+
+    @ti.kernel
+    def galerkin_values(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf,
+                        hg: Vf, hc: Sf, D: Mf, out: Sf):
+        """The element values the coarse (Galerkin) matrix sums, one write each (no atomics):
+        the 9 entries of each selected spring block, then c g g^T (12 x 12) of each selected
+        hinge, then the 9 entries of each listed vertex's diagonal block (after ``hessian``)."""
+        ti.loop_config(serialize=serial)
+        for q in range(ms):
+            H = Hs[spr_sel[q]]
+            for r in ti.static(range(3)):
+                for c in ti.static(range(3)):
+                    out[9 * q + 3 * r + c] = H[r, c]
+        off = 9 * ms
+        ti.loop_config(serialize=serial)
+        for q in range(mh):
+            h = hin_sel[q]
+            ch = hc[h]
+            for a in ti.static(range(4)):
+                for b in ti.static(range(4)):
+                    ga = hg[4 * h + a]
+                    gb = hg[4 * h + b]
+                    for r in ti.static(range(3)):
+                        for c in ti.static(range(3)):
+                            out[off + 144 * q + 12 * (3 * a + r) + 3 * b + c] = ch * ga[r] * gb[c]
+        off2 = off + 144 * mh
+        ti.loop_config(serialize=serial)
+        for q in range(mf):
+            Dv = D[free_sel[q]]
+            for r in ti.static(range(3)):
+                for c in ti.static(range(3)):
+                    out[off2 + 9 * q + 3 * r + c] = Dv[r, c]
 
     @ti.func
     def matvec(ns, nh, n, spr: ti.template(), Hs: ti.template(), hin: ti.template(), hg: ti.template(),
@@ -390,7 +474,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 for c in ti.static(range(3)):
                     A[3 * v + r, 3 * v + c] += (1.0 - p) * D[v][r, c] + (p if r == c else 0.0)
 
-    return dict(assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, matvec=matvec_k, pcg_start=pcg_start,
+    return dict(assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
+                galerkin_values=galerkin_values, matvec=matvec_k, pcg_start=pcg_start,
                 pcg_block=pcg_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
 
@@ -527,16 +612,23 @@ class ClothKernels:
                           self.hg, self.hc, self.D, self.Pinv, self.x, self.xt, self.cp, self.cn, self.cw,
                           self.cact, self.clam)
 
+    def _jacobi_dir(self) -> float:
+        """dx = -Pinv grad at the current x (after ``_gradient``) into ``self.dx``, from the
+        diagonal blocks alone; returns grad . dx."""
+        self.k["jacobi_dir"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k, self.spr_kind,
+                             self.hin, self.hin_k, self.mass, self.pinned, self.vptr, self.vslot, self.slot_m, self.x,
+                             self.xt, self.cp, self.cn, self.cw, self.cact, self.clam, self.grad, self.dx)
+        return float(self.k["red"][0][None])
+
     def jacobi_step(self, x=None) -> np.ndarray:
         """One block-Jacobi preconditioned gradient step ``-P^-1 dE/dx`` (N,3) m at x (the
-        classical solver's preconditioner: 3x3 diagonal Hessian blocks); pinned rows are zero."""
+        classical solver's preconditioner: 3x3 diagonal Hessian blocks); pinned rows are zero.
+        Leaves the free-only gradient in ``self.grad`` and the step in ``self.dx``."""
         if x is not None:
             self.set_x(x)
         self._gradient(1)
-        self._hessian()
-        g = self.grad.to_numpy().astype(np.float64)
-        P = self.Pinv.to_numpy().astype(np.float64)
-        return -np.einsum("nij,nj->ni", P, g)
+        self._jacobi_dir()
+        return self.dx.to_numpy().astype(np.float64)
 
     def _matvec(self, p, y) -> float:
         self.k["matvec"](self.NS, self.H, self.N, self.spr, self.Hs, self.hin, self.hg, self.hc, self.pinned,

@@ -44,12 +44,12 @@ DEFAULT_CHECKPOINT = WEIGHTS_DIR / "gnn_small_jitter.pt"
 class StepProblem:
     """Network inputs and energy inputs of one step of one garment (see :func:`step_problem`)."""
 
-    node: torch.Tensor
+    node: torch.Tensor | None  # None: built without features (features=False)
     edges: list
     senders: list
     receivers: list
-    body: torch.Tensor
-    mask: torch.Tensor
+    body: torch.Tensor | None
+    mask: torch.Tensor | None
     x_pred: np.ndarray  # (N,3) inertial guess plus one block-Jacobi step, pins at their targets, m
     inputs: StepInputs  # energy inputs (contacts tracked from x_t; friction lam not yet set)
 
@@ -75,10 +75,12 @@ class GarmentCache:
 
 
 def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
-                 b1: np.ndarray, skin0: np.ndarray, pin: np.ndarray, dt: float, contact) -> StepProblem:
+                 b1: np.ndarray, skin0: np.ndarray, pin: np.ndarray, dt: float, contact,
+                 features: bool = True) -> StepProblem:
     """Features and energy inputs of one step from x_t, v_t (N,3) (m, m/s), body vertices
     b0 -> b1 (V,3), skinned cloth positions at the start (skin0) and end (pin) of the step
-    (N,3; the pinned rows of ``pin`` are the pin targets), dt s, ContactSettings."""
+    (N,3; the pinned rows of ``pin`` are the pin targets), dt s, ContactSettings.
+    features=False leaves the network inputs None (the ablation, which does not run it)."""
     free = ~model.pinned
     cset = cache.contacts.contacts(x_t, b0, b1, contact, free)
     cset.lam[:] = 0.0
@@ -91,6 +93,8 @@ def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: n
     K.set_inputs(inputs)
     jac = K.jacobi_step(x_pred)
     x_pred = x_pred + jac  # the base the network's acceleration is added to
+    if not features:
+        return StepProblem(None, [], cache.static.senders, cache.static.receivers, None, None, x_pred, inputs)
     lbs = pin - skin0 - dt * v_t
     normals = mesh_ops.vertex_normals(x_t, model.faces)
     node = F.node_features(v_t * dt, normals, model.pinned, cache.params_norm, jac, lbs)
@@ -248,7 +252,7 @@ class NeuralStepper(Stepper):
 
     def predict(self, model, cache, x, v, b0, b1, skin0, pin, h) -> np.ndarray:
         """Positions (N,3) after one network step of h seconds."""
-        prob = step_problem(model, cache, x, v, b0, b1, skin0, pin, h, self.contact)
+        prob = step_problem(model, cache, x, v, b0, b1, skin0, pin, h, self.contact, features=self.use_network)
         if cache.first:
             cache.first = False
             if not prob.inputs.contacts.active.any():

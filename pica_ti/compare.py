@@ -13,6 +13,13 @@ Every method is measured two ways:
 * **rollout**: the method simulates the scene on its own; ``rollout_err_mm`` is the mean
   vertex distance to the reference rollout after one second, plus the health metrics and
   ``ms_per_frame`` (stepping only, the first step, which compiles kernels, excluded).
+
+Each method's place against the classical speed-error front (:func:`front_analysis`):
+``within_limits`` (the rollout keeps penetration under 1% and stretch under 1.5, no NaN:
+the limits the classical default meets on every hard scene), ``dominated_by`` (the classical
+settings at least as fast and at least as accurate, one-step mean error, one of the two
+strictly) and ``dominated_by_within_limits`` (the same among the classical settings whose
+own rollouts stay within the limits). A method with an empty list is on or beyond that front.
 """
 from __future__ import annotations
 
@@ -45,13 +52,18 @@ METHODS = {
     # after the network: Galerkin step, then twice 3 Jacobi smoothing steps and a Galerkin step
     "neural+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2)),
     "neural+cycle1": ("neural", dict(coarse=128, smooth=3, sweeps=1)),  # one smoothing sweep
+    "neural+cycle4": ("neural", dict(coarse=128, smooth=3, sweeps=4)),  # four
     # the ablation: the same stepper with the network's answer replaced by its base
     "jacobi+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2, use_network=False)),
+    "jacobi+cycle4": ("neural", dict(coarse=128, smooth=3, sweeps=4, use_network=False)),
     "skinned": ("skinned", {}),
 }
+#: rollout health limits (tests/test_hard_cases.py and the neural rollouts assert the same)
+LIMITS = {"penetration_fraction_max": 0.01, "stretch_max": 1.5}
+
 DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n2", "classical-n1", "classical-2grid",
-                   "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "jacobi+cycle",
-                   "skinned")
+                   "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
+                   "jacobi+cycle", "jacobi+cycle4", "skinned")
 
 
 def make_method(name: str, substeps, checkpoint=None):
@@ -155,8 +167,32 @@ def compare_scene(scene, methods=DEFAULT_METHODS, frames: int | None = None, sta
                         "any_nan": m["any_nan"], "max_speed": m["max_speed"],
                         **(steps.get(name) or {"step_err_mean_mm": 0.0, "step_err_max_mm": 0.0, "energy_gap": 0.0,
                                                "states": 0})}
+    for name, extra in front_analysis(report).items():
+        report[name].update(extra)
     report["_scene"] = {"vertices": {g.name: g.num_vertices for g in setup.models}, "dt": setup.dt, "frames": n}
     return report
+
+
+def within_limits(metrics: dict) -> bool:
+    """True when a rollout's metrics keep to LIMITS and hold no NaN."""
+    return (not metrics["any_nan"]) and all(metrics[k] < v for k, v in LIMITS.items())
+
+
+def front_analysis(report: dict) -> dict:
+    """Per method of ``report`` ({method: metrics}, keys starting with '_' skipped):
+    within_limits, dominated_by and dominated_by_within_limits (see the module docstring).
+    Classical settings are the methods METHODS runs with the classical stepper."""
+    rows = {k: v for k, v in report.items() if not k.startswith("_")}
+    classical = [k for k in rows if k in METHODS and METHODS[k][0] == "classical"]
+    ok = {k: within_limits(v) for k, v in rows.items()}
+    out = {}
+    for name, r in rows.items():
+        t, e = r["ms_per_frame"], r["step_err_mean_mm"]
+        by = [c for c in classical if c != name and rows[c]["ms_per_frame"] <= t and rows[c]["step_err_mean_mm"] <= e
+              and (rows[c]["ms_per_frame"] < t or rows[c]["step_err_mean_mm"] < e)]
+        out[name] = {"within_limits": ok[name], "dominated_by": by,
+                     "dominated_by_within_limits": [c for c in by if ok[c]]}
+    return out
 
 
 def report_markdown(reports: dict, machine: str) -> str:
@@ -164,14 +200,17 @@ def report_markdown(reports: dict, machine: str) -> str:
     lines = ["# Neural vs classical: speed against error", "", f"Machine: {machine}.", "",
              "Errors against the converged classical solver (`reference`); one-step errors from identical "
              "states, rollout error after one second; energy gap = share of the reference's energy decrease "
-             "left undone.", ""]
+             "left undone. `limits`: the rollout keeps penetration under 1% and stretch under 1.5. "
+             "`behind`: the classical settings at least as fast and as accurate (one-step mean error); in "
+             "parentheses those whose own rollouts fail the limits; none: on or beyond the classical front.", ""]
     cols = ("ms_per_frame", "step_err_mean_mm", "step_err_max_mm", "energy_gap", "rollout_err_mm",
             "penetration_fraction_max", "stretch_max", "any_nan")
     for scene, rep in reports.items():
         meta = rep.get("_scene", {})
         lines += [f"## {scene} ({', '.join(f'{k}: {v} vertices' for k, v in meta.get('vertices', {}).items())}, "
                   f"dt = {meta.get('dt', 0):.4f} s)", "",
-                  "| method | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+                  "| method | " + " | ".join(cols) + " | limits | behind |", "|---|" + "---|" * (len(cols) + 2)]
+        fronts = front_analysis(rep)  # recomputed: a reused scene file may predate it
         for name, r in rep.items():
             if name.startswith("_"):
                 continue
@@ -180,6 +219,10 @@ def report_markdown(reports: dict, machine: str) -> str:
                 v = r[c]
                 cells.append(str(v) if isinstance(v, bool) else (f"{v:.4f}" if c in ("energy_gap", "penetration_fraction_max")
                                                                  else f"{v:.3g}" if c != "ms_per_frame" else f"{v:.1f}"))
+            inside = fronts[name]["dominated_by_within_limits"]
+            rest = [c for c in fronts[name]["dominated_by"] if c not in inside]
+            cells.append("ok" if fronts[name]["within_limits"] else "fail")
+            cells.append(", ".join(inside + [f"({c})" for c in rest]) or "none")
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

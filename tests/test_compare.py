@@ -50,6 +50,9 @@ def test_report_contents(report):
     assert r["skinned"]["step_err_mean_mm"] > 5 * r["classical"]["step_err_mean_mm"]
     md = (d / "out" / "report.md").read_text()
     assert all(f"| {m} |" in md for m in ("reference", "classical", "neural", "skinned"))
+    for m in ("reference", "classical", "neural", "skinned"):  # the front analysis is in the report
+        assert {"within_limits", "dominated_by", "dominated_by_within_limits"} <= set(r[m]), m
+    assert r["reference"]["dominated_by"] == []  # nothing is more accurate than the reference
     png = (d / "out" / "speed_vs_error.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
 
@@ -64,6 +67,43 @@ def test_rerun_reuses_finished_scenes(report):
              "--methods", "reference,classical,neural,skinned", "--quiet"])
     assert p.returncode == 0, p.stderr
     assert json.loads((d / "out" / "report.json").read_text())["scenes"]["tiny"]["reference"]["ms_per_frame"] == -1.0
+
+
+def test_front_analysis_against_a_brute_force_reading():
+    """A hand-built report: a row is behind a classical setting exactly when that setting is at
+    least as fast and as accurate and strictly better in one; the within-limits list drops
+    settings whose rollouts fail the limits; non-classical rows never dominate."""
+    from pica_ti.compare import LIMITS, METHODS, front_analysis
+
+    def row(ms, err, pen=0.0, stretch=1.1, nan=False):
+        return {"ms_per_frame": ms, "step_err_mean_mm": err, "penetration_fraction_max": pen,
+                "stretch_max": stretch, "any_nan": nan}
+
+    rep = {"reference": row(1000, 0.0), "classical": row(100, 0.3), "classical-n3": row(50, 0.9, stretch=1.7),
+           "classical-n1": row(10, 2.0, pen=0.2), "classical-2grid": row(50, 0.9),  # ties n3 exactly
+           "neural": row(60, 1.0), "neural+cycle": row(40, 0.5), "jacobi+cycle": row(30, 0.4),
+           "skinned": row(1, 50.0, stretch=9.0), "_scene": {"vertices": {}}}
+    fa = front_analysis(rep)
+    assert "_scene" not in fa
+    classical = [k for k in rep if k in METHODS and METHODS[k][0] == "classical"]
+    for name, r in rep.items():
+        if name.startswith("_"):
+            continue
+        t, e = r["ms_per_frame"], r["step_err_mean_mm"]
+        ok = lambda q: not q["any_nan"] and all(q[k] < v for k, v in LIMITS.items())  # noqa: E731
+        brute = sorted(c for c in classical if c != name and (rep[c]["ms_per_frame"], rep[c]["step_err_mean_mm"]) != (t, e)
+                       and rep[c]["ms_per_frame"] <= t and rep[c]["step_err_mean_mm"] <= e)
+        assert sorted(fa[name]["dominated_by"]) == brute, name
+        assert sorted(fa[name]["dominated_by_within_limits"]) == [c for c in brute if ok(rep[c])], name
+        assert fa[name]["within_limits"] == ok(r), name
+    # the cases spelt out
+    assert sorted(fa["neural"]["dominated_by"]) == ["classical-2grid", "classical-n3"]
+    assert fa["neural"]["dominated_by_within_limits"] == ["classical-2grid"]
+    assert fa["classical-n3"]["dominated_by"] == [] and fa["classical-2grid"]["dominated_by"] == []  # a tie
+    assert fa["jacobi+cycle"]["dominated_by"] == [] and fa["neural+cycle"]["dominated_by"] == []
+    assert fa["classical-n1"]["within_limits"] is False and fa["skinned"]["dominated_by"] == []
+    # jacobi+cycle is faster and more accurate than neural, but it is not a classical setting
+    assert not any(k in v["dominated_by"] for v in fa.values() for k in ("neural", "jacobi+cycle", "skinned"))
 
 
 def test_bad_options_are_named(tmp_path):

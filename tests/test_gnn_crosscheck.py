@@ -17,7 +17,7 @@ import warnings
 import numpy as np
 import pytest
 
-from pica_ti.compare import make_method, one_step_errors, setup_scene
+from pica_ti.compare import LIMITS, make_method, one_step_errors, setup_scene
 from pica_ti.scene import SCENE_DIR, load_scene
 from pica_ti.simulate import run_scene
 
@@ -122,5 +122,5 @@ def test_neural_rollout_stays_within_the_classical_limits(path, rollouts):
     """Penetration under 1% and stretch under 1.5, the limits the classical solver meets."""
     m = _rollout(path, rollouts).metrics
     print(path.stem, {k: m[k] for k in ("ms_per_frame", "penetration_fraction_max", "stretch_max", "max_speed")})
-    assert m["penetration_fraction_max"] < 0.01
-    assert m["stretch_max"] < 1.5
+    for key, limit in LIMITS.items():  # penetration fraction 0.01, stretch 1.5
+        assert m[key] < limit, key

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from pica_ti.compare import LIMITS
 from pica_ti.scene import SCENE_DIR, load_scene
 from pica_ti.simulate import run_scene
 
@@ -31,8 +32,8 @@ def test_hard_case_stays_stable(path):
     for x in res.garments.values():
         assert all(math.isfinite(v) for v in x.ravel()[:: max(1, x.size // 1000)])
     assert m["max_speed"] < 20.0
-    assert m["penetration_fraction_max"] < 0.01
-    assert m["stretch_max"] < 1.5
+    for key, limit in LIMITS.items():  # penetration fraction 0.01, stretch 1.5
+        assert m[key] < limit, key
 
 
 def test_hard_scenes_cover_the_issue_list():

@@ -219,6 +219,20 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         return Dv
 
     @ti.func
+    def hinge_slots(h, ns, par: ti.template(), hin: ti.template(), hin_k: ti.template(), x: ti.template(),
+                    slot_m: ti.template()):
+        """Hinge h's Gauss-Newton diagonal blocks c g_k g_k^T into its four vertex slots;
+        returns (c, the four angle gradients)."""
+        th, ga, gb, gc, gd = hinge_geom(x, hin[h])
+        c = par[P_BENDING] * hin_k[h]
+        base = 2 * ns + 4 * h
+        slot_m[base] = c * ga.outer_product(ga)
+        slot_m[base + 1] = c * gb.outer_product(gb)
+        slot_m[base + 2] = c * gc.outer_product(gc)
+        slot_m[base + 3] = c * gd.outer_product(gd)
+        return c, ga, gb, gc, gd
+
+    @ti.func
     def block_inverse(B, pinned_v):
         """The block-Jacobi preconditioner block (zero for a pinned vertex)."""
         I3 = ti.Matrix.identity(real, 3)
@@ -241,18 +255,12 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             slot_m[2 * e + 1] = H
         ti.loop_config(serialize=serial)
         for h in range(nh):
-            th, ga, gb, gc, gd = hinge_geom(x, hin[h])
-            c = par[P_BENDING] * hin_k[h]
+            c, ga, gb, gc, gd = hinge_slots(h, ns, par, hin, hin_k, x, slot_m)
             hc[h] = c
             hg[4 * h] = ga
             hg[4 * h + 1] = gb
             hg[4 * h + 2] = gc
             hg[4 * h + 3] = gd
-            base = 2 * ns + 4 * h
-            slot_m[base] = c * ga.outer_product(ga)
-            slot_m[base + 1] = c * gb.outer_product(gb)
-            slot_m[base + 2] = c * gc.outer_product(gc)
-            slot_m[base + 3] = c * gd.outer_product(gd)
         ti.loop_config(serialize=serial)
         for v in range(n):
             Dv = vertex_block(v, par, mass, x, xt, cp, cn, cw, cact, clam)
@@ -275,13 +283,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             slot_m[2 * e + 1] = H
         ti.loop_config(serialize=serial)
         for h in range(nh):
-            th, ga, gb, gc, gd = hinge_geom(x, hin[h])
-            c = par[P_BENDING] * hin_k[h]
-            base = 2 * ns + 4 * h
-            slot_m[base] = c * ga.outer_product(ga)
-            slot_m[base + 1] = c * gb.outer_product(gb)
-            slot_m[base + 2] = c * gc.outer_product(gc)
-            slot_m[base + 3] = c * gd.outer_product(gd)
+            hinge_slots(h, ns, par, hin, hin_k, x, slot_m)
         red[0][None] = 0.0
         red[3][None] = 0.0
         ti.loop_config(serialize=serial)

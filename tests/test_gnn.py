@@ -206,6 +206,50 @@ def test_short_training_lowers_the_loss(tmp_path):
     assert after < before - 0.3 * abs(before), (before, after)
 
 
+def test_train_validates_checkpoints_and_an_interrupted_run_resumes_to_the_same_weights(tmp_path, monkeypatch):
+    """train() end to end on a tiny garment: validation records a finite held-out error, the
+    outputs are written, and a run stopped by Ctrl-C after 4 of 6 iterations, then resumed,
+    ends with exactly the weights and log of the run that was never stopped."""
+    import json
+
+    import torch as T
+
+    from pica_ti.nn import train as TR
+
+    cfg = TR.TrainConfig(seed=5, iterations=6, latent=8, steps=1, levels=2, sequences=1, frames=6,
+                         templates=("skirt",), edge_lengths=(0.06,), motions=("walk",), val_sequences=1,
+                         max_rollout=2, collision_w0=1.0, val_every=3, checkpoint_every=3, threads=1)
+    pool = tmp_path / "pool"
+    whole = TR.train(cfg, tmp_path / "whole", pool, progress=False, name="g")
+    log = [json.loads(line) for line in (tmp_path / "whole" / "g_log.jsonl").read_text().splitlines()]
+    assert [r["it"] for r in log] == list(range(6))
+    assert all(np.isfinite(log[k]["val_step_err_mm"]) and log[k]["val_step_err_mm"] > 0 for k in (2, 5))
+    summary = json.loads((tmp_path / "whole" / "g.json").read_text())["summary"]
+    assert np.isfinite(summary["final_val_step_err_mm"]) and summary["iterations"] == 6
+
+    real = TR.Trainer.train_iteration
+
+    def stop_at_four(self):
+        if self.it == 4:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(TR.Trainer, "train_iteration", stop_at_four)
+    with pytest.raises(KeyboardInterrupt):
+        TR.train(cfg, tmp_path / "cut", pool, progress=False, name="g")
+    assert T.load(tmp_path / "cut" / "g_state.pt", weights_only=False)["it"] == 4
+    monkeypatch.setattr(TR.Trainer, "train_iteration", real)
+    resumed = TR.train(cfg, tmp_path / "cut", pool, resume=True, progress=False, name="g")
+    assert resumed.it == 6
+    for k, v in whole.net.state_dict().items():
+        T.testing.assert_close(resumed.net.state_dict()[k], v, rtol=0, atol=0)
+    cut_log = [json.loads(line) for line in (tmp_path / "cut" / "g_log.jsonl").read_text().splitlines()]
+    assert [r["loss"] for r in cut_log] == [r["loss"] for r in log]
+    with pytest.raises(PicaError, match="another training config"):
+        TR.train(TR.TrainConfig(**{**cfg.__dict__, "seed": 6}), tmp_path / "cut", pool, resume=True,
+                 progress=False, name="g")
+
+
 def test_cycle_loss_fine_tuning_from_a_checkpoint_needs_less_correction(tmp_path):
     """Fine-tuning with loss "cycle": --init loads the weights exactly, and a short run
     shrinks how far the two-grid correction moves the network's answer on fixed states

@@ -363,6 +363,7 @@ class Trainer:
         return correct(seq.model, cache, prob.inputs, x, self.cfg.correct_clusters, 1, self.cfg.correct_smooth,
                        self.cfg.correct_sweeps, friction_from=prob.x_pred)
 
+    @torch.no_grad()
     def validate(self, max_states: int = 12) -> dict:
         """Mean one-step error (mm) against the pool's classical next states, held-out motions:
         the network's answer, and (loss "cycle") that answer after the two-grid correction."""

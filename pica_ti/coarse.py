@@ -18,7 +18,7 @@ smoother (:func:`jacobi_smooth`) damps the fine-scale error the coarse space can
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from . import mesh_ops, runtime
@@ -110,7 +110,8 @@ class _GalerkinPlan:
                      + r3[None, None, :]).ravel())
         signs.append(np.ones(9 * len(self.free)))
         self.n_values = off2 + 9 * len(self.free)
-        self.A = csr_matrix((np.concatenate(signs), (np.concatenate(rows), np.concatenate(cols))),
+        # CSC: its index array runs over the values, not over the 9 C^2 entries of the result
+        self.A = csc_matrix((np.concatenate(signs), (np.concatenate(rows), np.concatenate(cols))),
                             shape=(n3 * n3, self.n_values))
         nd = lambda a: _ndarray(ti.i32, np.asarray(a, np.int32))  # noqa: E731
         self._spr, self._hin, self._free = nd(self.spr), nd(self.hin), nd(self.free)
@@ -229,7 +230,7 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
     for _ in range(steps):
         K._gradient(1)
         slope = K._jacobi_dir()
-        if not slope < 0:
+        if not (np.isfinite(slope) and slope < 0):
             break
         K.save_x0()
         alpha, moved = 1.0, False
@@ -241,6 +242,6 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
                 break
             alpha *= 0.5
         if not moved:
-            K.trial(0.0)  # back to the last accepted point
+            K.restore_x0()  # back to the last accepted point
             break
     return x + (K.get_x() - x_in)

@@ -17,7 +17,8 @@ from pica_ti.cloth import ClothModel
 from pica_ti.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.garment import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.coarse import _GalerkinPlan, cluster_labels, coarse_correction, jacobi_smooth, two_grid_cycle
+from pica_ti.coarse import (_GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
+                            two_grid_cycle)
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
 
@@ -141,6 +142,40 @@ def test_jacobi_smoothing_descends_towards_the_minimum_and_keeps_pins():
         assert E_star <= E[10]
         np.testing.assert_array_equal(y[m.pinned], x[m.pinned])
         np.testing.assert_allclose(jacobi_smooth(K, inputs, x, 10), y, atol=1e-12)
+
+
+def test_a_rejected_smoothing_step_leaves_the_last_accepted_point():
+    """When no trial point of the line search lowers the energy, the smoother stops at the
+    last accepted point, returns it, and leaves it in the kernels; at a minimiser (slope 0)
+    it stops without moving."""
+    m, K, inputs, x = case(seed=5)
+    K.set_inputs(inputs)
+    real = K.energy
+    calls = {"n": 0, "reject_after": None}
+
+    def energy(y=None):
+        calls["n"] += 1
+        e = real(y)
+        after = calls["reject_after"]
+        return e + 1.0 if after is not None and calls["n"] > after else e  # later trials look worse
+
+    K.energy = energy
+    try:
+        one = _smooth_steps(K, x, 1)  # one accepted step: count the energies it took
+        held = K.get_x()
+        calls["reject_after"], calls["n"] = calls["n"], 0
+        y = _smooth_steps(K, x, 3)  # the same step, then every trial of the second is rejected
+    finally:
+        K.energy = real
+    np.testing.assert_array_equal(y, one)
+    np.testing.assert_array_equal(K.get_x(), held)  # not a rejected trial point
+    assert np.abs(one - x).max() > 1e-6  # the accepted step did move
+    # at the minimiser of the block-Jacobi iteration nothing moves
+    K.set_inputs(inputs)
+    lab_all = cluster_labels(m.rest, m.faces, m.pinned, m.num_vertices)
+    x_star = coarse_correction(K, m, inputs, x, lab_all, iterations=40)
+    z = jacobi_smooth(K, inputs, x_star, 3)
+    assert np.abs(z - x_star).max() < 1e-6 * np.abs(one - x).max()
 
 
 def test_two_grid_sweeps_compose_the_stages_and_each_sweep_gets_closer_to_the_minimum():

@@ -83,6 +83,7 @@ def test_front_analysis_against_a_brute_force_reading():
            "classical-n1": row(10, 2.0, pen=0.2), "classical-2grid": row(50, 0.9),  # ties n3 exactly
            "neural": row(60, 1.0), "neural+cycle": row(40, 0.5), "jacobi+cycle": row(30, 0.4),
            "skinned": row(1, 50.0, stretch=9.0), "_scene": {"vertices": {}}}
+    assert LIMITS == {"penetration_fraction_max": 0.01, "stretch_max": 1.5}  # what the rollout tests loop over
     fa = front_analysis(rep)
     assert "_scene" not in fa
     classical = [k for k in rep if k in METHODS and METHODS[k][0] == "classical"]

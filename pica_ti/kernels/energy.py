@@ -625,7 +625,9 @@ class ClothKernels:
     def jacobi_step(self, x=None) -> np.ndarray:
         """One block-Jacobi preconditioned gradient step ``-P^-1 dE/dx`` (N,3) m at x (the
         classical solver's preconditioner: 3x3 diagonal Hessian blocks); pinned rows are zero.
-        Leaves the free-only gradient in ``self.grad`` and the step in ``self.dx``."""
+        Leaves the free-only gradient in ``self.grad`` and the step in ``self.dx``; it does not
+        refresh the Hessian buffers (``Hs``, ``hg``, ``hc``, ``D``, ``Pinv``): call ``_hessian``
+        before ``pcg``, ``direct`` or a matrix-free product."""
         if x is not None:
             self.set_x(x)
         self._gradient(1)
@@ -691,6 +693,10 @@ class ClothKernels:
 
     def save_x0(self) -> None:
         self.k["copy"](self.N, self.x, self.x0)
+
+    def restore_x0(self) -> None:
+        """x = x0 (the point ``save_x0`` kept)."""
+        self.k["copy"](self.N, self.x0, self.x)
 
     def trial(self, alpha: float) -> None:
         """x = x0 + alpha dx."""

@@ -391,3 +391,38 @@ def test_coarse_correction_lowers_the_network_step_energy(tiny_setup):
     K.set_inputs(prob.inputs)
     assert K.energy(x_fixed) < K.energy(x_plain)
     assert not np.allclose(x_fixed, x_plain)
+
+
+def test_strain_limiting_shortens_over_long_edges_and_keeps_pins():
+    """One over-long edge is brought exactly to the limit (split between free ends, all on the
+    free end when the other is pinned); on a heavily stretched hanging sheet more passes get
+    closer to the limit, and pinned vertices never move."""
+    from pica_ti import mesh_ops
+    from pica_ti.nn.stepper import limit_strain
+
+    x = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])
+    e = np.array([[0, 1]])
+    for free, expect in (([True, True], [[0.0375, 0, 0], [0.1625, 0, 0]]), ([False, True], [[0, 0, 0], [0.125, 0, 0]])):
+        y = limit_strain(x, e, np.array([0.1]), np.array(free), 1.25)
+        np.testing.assert_allclose(y, expect, atol=1e-12)
+    n = 8
+    u = np.linspace(0, 0.2, n)
+    X, Y = np.meshgrid(u, u, indexing="ij")
+    v = np.stack([X.ravel(), np.zeros(n * n), Y.ravel()], 1)
+    idx = np.arange(n * n).reshape(n, n)
+    f = [[idx[i, j], idx[i + 1, j], idx[i + 1, j + 1]] for i in range(n - 1) for j in range(n - 1)]
+    f += [[idx[i, j], idx[i + 1, j + 1], idx[i, j + 1]] for i in range(n - 1) for j in range(n - 1)]
+    e = mesh_ops.unique_edges(np.array(f))
+    rl = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    free = np.ones(n * n, bool)
+    free[idx[0]] = False
+    x = v.copy()
+    x[free, 1] -= np.linspace(0, 0.3, n * n)[free]  # pulled down, up to 3x stretched
+    x[free] += np.random.default_rng(0).normal(scale=0.01, size=(int(free.sum()), 3))
+
+    def stretch(y):
+        return (np.linalg.norm(y[e[:, 0]] - y[e[:, 1]], axis=1) / rl).max()
+
+    s = [stretch(limit_strain(x, e, rl, free, 1.25, it)) for it in (10, 50, 200)]
+    assert stretch(x) > 3.0 and s[0] < stretch(x) and s[1] < s[0] and s[2] < s[1] and s[2] < 1.35, s
+    np.testing.assert_array_equal(limit_strain(x, e, rl, free, 1.25)[~free], x[~free])

@@ -87,7 +87,7 @@ ROLLOUT_SCENES = [SCENE_DIR / "default.yaml"] + sorted((SCENE_DIR / "hard").glob
 #: (penetration fraction max, stretch max); strict, so a better stepper that passes one makes
 #: this list fail until it is updated. README "Neural stepper" has the table.
 MISSES = {
-    "spin_3rps": "penetration 0.92%, stretch 2.93",
+    "spin_3rps": "penetration 1.07%, stretch 3.77 (the projection out of the body stretches edges the limiter held at 1.47)",
 }
 
 

@@ -11,7 +11,7 @@ the body at t carried with the surface to t+1, within BODY_RADIUS). With
 ``project_collisions`` (default) a vertex that ends a step closer than ``eps/2`` to the body
 along its contact normal is moved out to ``eps/2`` (a position-level projection, the cheap
 classical safeguard HOOD does without), and edges stretched beyond ``strain_limit`` times
-their rest length are shortened by a few passes of strain limiting (Provot 1995). Both are
+their rest length are shortened by strain limiting (Provot 1995; up to 50 passes). Both are
 on by default because the network alone drifts in long rollouts (stretch 2.57 after 60
 frames of the default scene); compare.py reports the raw network too.
 
@@ -301,10 +301,12 @@ def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.nd
 
 
 def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, free: np.ndarray, limit: float,
-                 iterations: int = 10) -> np.ndarray:
+                 iterations: int = 50) -> np.ndarray:
     """Shorten edges (E,2) longer than ``limit`` x rest length (Provot-style strain limiting):
     per pass, every over-long edge moves its free endpoints (N,) bool towards each other by
-    its excess, split between them, and each vertex takes the mean of its corrections."""
+    its excess, split between them, and each vertex takes the mean of its corrections; it
+    stops once no edge is over. The mean converges slowly where edges pull a vertex apart:
+    10 passes left jump_3g's worst edge at 1.49 of its rest length, 50 take it to 1.35."""
     x = x.copy()
     i, j = edges[:, 0], edges[:, 1]
     wi, wj = free[i].astype(np.float64), free[j].astype(np.float64)

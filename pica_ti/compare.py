@@ -167,8 +167,7 @@ def compare_scene(scene, methods=DEFAULT_METHODS, frames: int | None = None, sta
                         "any_nan": m["any_nan"], "max_speed": m["max_speed"],
                         **(steps.get(name) or {"step_err_mean_mm": 0.0, "step_err_max_mm": 0.0, "energy_gap": 0.0,
                                                "states": 0})}
-    for name, extra in front_analysis(report).items():
-        report[name].update(extra)
+    add_front_analysis(report)
     report["_scene"] = {"vertices": {g.name: g.num_vertices for g in setup.models}, "dt": setup.dt, "frames": n}
     return report
 
@@ -193,6 +192,13 @@ def front_analysis(report: dict) -> dict:
         out[name] = {"within_limits": ok[name], "dominated_by": by,
                      "dominated_by_within_limits": [c for c in by if ok[c]]}
     return out
+
+
+def add_front_analysis(report: dict) -> dict:
+    """``report`` with each method's :func:`front_analysis` fields merged in (in place)."""
+    for name, extra in front_analysis(report).items():
+        report[name].update(extra)
+    return report
 
 
 def report_markdown(reports: dict, machine: str) -> str:

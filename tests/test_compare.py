@@ -92,8 +92,9 @@ def test_front_analysis_against_a_brute_force_reading():
             continue
         t, e = r["ms_per_frame"], r["step_err_mean_mm"]
         ok = lambda q: not q["any_nan"] and all(q[k] < v for k, v in LIMITS.items())  # noqa: E731
-        brute = sorted(c for c in classical if c != name and (rep[c]["ms_per_frame"], rep[c]["step_err_mean_mm"]) != (t, e)
-                       and rep[c]["ms_per_frame"] <= t and rep[c]["step_err_mean_mm"] <= e)
+        point = {c: (rep[c]["ms_per_frame"], rep[c]["step_err_mean_mm"]) for c in classical}
+        brute = sorted(c for c in classical if c != name and point[c] != (t, e)
+                       and point[c][0] <= t and point[c][1] <= e)
         assert sorted(fa[name]["dominated_by"]) == brute, name
         assert sorted(fa[name]["dominated_by_within_limits"]) == [c for c in brute if ok(rep[c])], name
         assert fa[name]["within_limits"] == ok(r), name

@@ -20,7 +20,7 @@ from pica_ti.errors import PicaError  # noqa: E402
 
 
 def main(argv=None) -> int:
-    from pica_ti.compare import (DEFAULT_METHODS, METHODS, compare_scene, front_analysis, plot_speed_vs_error,
+    from pica_ti.compare import (DEFAULT_METHODS, METHODS, add_front_analysis, compare_scene, plot_speed_vs_error,
                                  report_markdown)
     from pica_ti.export import atomic_write_json
     from pica_ti.scene import load_scene
@@ -54,10 +54,7 @@ def main(argv=None) -> int:
             if part.is_file():
                 saved = json.loads(part.read_text())
                 if saved.get("options") == opts and saved.get("file") == str(sc.file):
-                    rep = saved["report"]
-                    for name, extra in front_analysis(rep).items():  # a file from before the analysis
-                        rep[name].update(extra)
-                    reports[sc.name] = rep
+                    reports[sc.name] = add_front_analysis(saved["report"])  # a file may predate it
                     continue
             if not a.quiet:
                 print(f"[compare] {sc.name}: {', '.join(methods)}", file=sys.stderr)

@@ -184,7 +184,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             grad[v] = g
 
     @ti.func
-    def spring_block(e, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(), spr_kind: ti.template(), x: ti.template(), xt: ti.template()):
+    def spring_block(e, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(),
+                     spr_kind: ti.template(), x: ti.template(), xt: ti.template()):
         """The PSD 3x3 Hessian block of spring e (stretch/shear projected, plus damping)."""
         I3 = ti.Matrix.identity(real, 3)
         i, j = spr[e][0], spr[e][1]
@@ -201,8 +202,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         return H
 
     @ti.func
-    def vertex_block(v, par: ti.template(), mass: ti.template(), x: ti.template(), xt: ti.template(), cp: ti.template(), cn: ti.template(), cw: ti.template(), cact: ti.template(),
-                     clam: ti.template()):
+    def vertex_block(v, par: ti.template(), mass: ti.template(), x: ti.template(), xt: ti.template(),
+                     cp: ti.template(), cn: ti.template(), cw: ti.template(), cact: ti.template(), clam: ti.template()):
         """The per-vertex 3x3 block: inertia, contact penalty, friction."""
         I3 = ti.Matrix.identity(real, 3)
         dt = par[P_DT]
@@ -275,7 +276,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                    hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, x: Vf, xt: Vf,
                    cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, dx: Vf):
         """dx = -Pinv grad from the diagonal blocks alone (what ``hessian`` gives Pinv, without
-        writing the off-diagonal data); red[0] = grad . dx, red[3] = max |dx|."""
+        writing the off-diagonal data); red[0] = grad . dx."""
         ti.loop_config(serialize=serial)
         for e in range(ns):
             H = spring_block(e, par, spr, spr_L, spr_k, spr_kind, x, xt)
@@ -285,7 +286,6 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         for h in range(nh):
             hinge_slots(h, ns, par, hin, hin_k, x, slot_m)
         red[0][None] = 0.0
-        red[3][None] = 0.0
         ti.loop_config(serialize=serial)
         for v in range(n):
             B = vertex_block(v, par, mass, x, xt, cp, cn, cw, cact, clam)
@@ -294,7 +294,6 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             d = -(block_inverse(B, pinned[v]) @ grad[v])
             dx[v] = d
             red[0][None] += ti.cast(grad[v].dot(d), ti.f64)
-            ti.atomic_max(red[3][None], ti.cast(d.norm(), ti.f64))
 
     @ti.kernel
     def galerkin_values(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf,

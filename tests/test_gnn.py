@@ -95,6 +95,55 @@ def test_network_is_permutation_equivariant():
     assert out.abs().max() > 1e-3  # not a constant
 
 
+def test_sparse_message_sums_match_index_add():
+    """Inference sums messages with a CSR matrix per level; with autograd on (training) the
+    network uses index_add_. Both give the same output on a two-level graph."""
+    from pica_ti.nn.gnn import aggregation_matrix
+
+    torch.manual_seed(1)
+    n = 7
+    g = build_graph(grid(n), n * n, max_levels=2, target_diameter=4)
+    net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), 16, 3, 2).double()
+    N = n * n
+    S = [torch.as_tensor(s) for s in g.senders]
+    R = [torch.as_tensor(r) for r in g.receivers]
+    args = (torch.randn(N, len(F.NODE_FEATURES), dtype=torch.double),
+            [torch.randn(len(s), len(F.EDGE_FEATURES), dtype=torch.double) for s in S], S, R,
+            torch.randn(N, len(F.BODY_FEATURES), dtype=torch.double), (torch.rand(N, 1) > 0.5).double())
+    A = [aggregation_matrix(r, N, torch.double) for r in R]
+    dense = torch.zeros(N, len(R[0]), dtype=torch.double)
+    dense[R[0], torch.arange(len(R[0]))] = 1.0
+    torch.testing.assert_close(A[0].to_dense(), dense, rtol=0, atol=0)
+    trained = net(*args, A)  # autograd on: index_add_ path
+    with torch.no_grad():
+        fast = net(*args, A)
+        slow = net(*args)
+    torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(trained.detach(), slow, rtol=1e-12, atol=1e-12)
+
+
+def test_edge_feature_kernel_matches_numpy(tiny_setup):
+    """The Taichi edge-feature loop against a numpy evaluation of the same layout, on every
+    level of a skirt's graph at a perturbed state."""
+    model = tiny_setup[0]
+    g = build_graph(model.faces, model.num_vertices, max_levels=3, name="skirt")
+    static = F.StaticEdges.of(g, model.rest)
+    rng = np.random.default_rng(4)
+    x = model.rest + rng.normal(scale=0.01, size=model.rest.shape)
+    xp = x + rng.normal(scale=0.01, size=x.shape)
+    got = F.edge_features(static, x, xp)
+    assert len(got) == len(g.senders) >= 2
+    for f, s, r in zip(got, g.senders, g.receivers):
+        s, r = np.asarray(s), np.asarray(r)
+        L = np.linalg.norm(model.rest[r] - model.rest[s], axis=1)[:, None]
+        d, dp = x[r] - x[s], xp[r] - xp[s]
+        ref = np.concatenate([d / L, np.linalg.norm(d, axis=1, keepdims=True) / L - 1.0,
+                              np.linalg.norm(dp, axis=1, keepdims=True) / L - 1.0,
+                              (model.rest[r] - model.rest[s]) / L, np.log(L / 0.03)], 1)
+        assert f.dtype == np.float32 and f.shape == (len(s), len(F.EDGE_FEATURES))
+        np.testing.assert_allclose(f, ref, rtol=2e-6, atol=1e-6)
+
+
 def _save_ckpt(path, net, **over):
     ck = {"config": net.config, "layout": dict(F.FEATURE_LAYOUT), "state_dict": net.state_dict(), "dt": 1 / 30}
     ck.update(over)
@@ -426,3 +475,49 @@ def test_strain_limiting_shortens_over_long_edges_and_keeps_pins():
     s = [stretch(limit_strain(x, e, rl, free, 1.25, it)) for it in (10, 50, 200)]
     assert stretch(x) > 3.0 and s[0] < stretch(x) and s[1] < s[0] and s[2] < s[1] and s[2] < 1.35, s
     np.testing.assert_array_equal(limit_strain(x, e, rl, free, 1.25)[~free], x[~free])
+
+
+def _limit_strain_numpy(x, edges, rest, free, limit, iterations):
+    """Dense numpy reference of one Jacobi-mean strain-limiting loop (the pre-Taichi code)."""
+    x = x.copy()
+    i, j = edges[:, 0], edges[:, 1]
+    wi, wj = free[i].astype(float), free[j].astype(float)
+    ws = wi + wj
+    n = len(x)
+    for _ in range(iterations):
+        d = x[j] - x[i]
+        length = np.linalg.norm(d, axis=1)
+        o = np.nonzero((length > limit * rest) & (ws > 0))[0]
+        if not len(o):
+            break
+        corr = ((length[o] - limit * rest[o]) / length[o])[:, None] * d[o]
+        delta = np.zeros((n, 3))
+        for k in range(3):
+            delta[:, k] += np.bincount(i[o], (wi[o] / ws[o]) * corr[:, k], n)
+            delta[:, k] -= np.bincount(j[o], (wj[o] / ws[o]) * corr[:, k], n)
+        count = np.bincount(i[o], wi[o], n) + np.bincount(j[o], wj[o], n)
+        x += delta / np.maximum(count, 1.0)[:, None]
+    return x
+
+
+@pytest.mark.parametrize("serial", [True, False])
+def test_strain_limiter_kernels_match_numpy_reference(serial, tiny_setup):
+    """Both kernel paths (the CPU's one serial kernel, the GPU's two parallel loops per pass)
+    give the dense numpy loop's positions on a randomly perturbed garment with pins, pass
+    for pass, and report how many passes moved vertices."""
+    from pica_ti.kernels.strain import StrainLimiter
+
+    m = tiny_setup[0]
+    free = ~m.pinned
+    x = m.rest + np.random.default_rng(3).normal(scale=0.01, size=m.rest.shape)
+    lim = StrainLimiter(m.edges, m.rest_lengths, free)
+    lim.serial = serial
+    for it in (1, 3, 50):
+        ref = _limit_strain_numpy(x, m.edges, m.rest_lengths, free, 1.1, it)
+        got = lim(x, 1.1, it)
+        np.testing.assert_allclose(got, ref, atol=1e-12, rtol=0)
+        assert lim.last_passes == it or (it == 50 and lim.last_passes < 50)
+    assert np.abs(got - x).max() > 1e-3  # it did move vertices
+    np.testing.assert_array_equal(got[m.pinned], x[m.pinned])
+    with pytest.raises(PicaError, match=r"positions must have shape"):
+        lim(x[:-1], 1.1)

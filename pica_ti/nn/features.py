@@ -71,22 +71,27 @@ def symlog(a: np.ndarray) -> np.ndarray:
 
 @dataclass
 class StaticEdges:
-    """Per-level rest data of a graph: rest offsets (E_l,3) m and lengths (E_l,) m."""
+    """Per-level rest data of a graph: rest offsets (E_l,3) m and lengths (E_l,) m, and the
+    Taichi kernel that builds the edge features from them."""
 
     senders: list
     receivers: list
     rest_offset: list
     rest_length: list
+    kernel: object = None
 
     @staticmethod
     def of(graph, rest: np.ndarray) -> "StaticEdges":
+        from ..kernels.graph_features import EdgeFeatures
+
         offs, lens = [], []
         for s, r in zip(graph.senders, graph.receivers):
             d = rest[r] - rest[s]
             offs.append(d)
             lens.append(np.linalg.norm(d, axis=1))
         return StaticEdges([torch.as_tensor(s) for s in graph.senders],
-                           [torch.as_tensor(r) for r in graph.receivers], offs, lens)
+                           [torch.as_tensor(r) for r in graph.receivers], offs, lens,
+                           EdgeFeatures(graph.senders, graph.receivers, offs, lens))
 
 
 def node_features(v_frame: np.ndarray, normals: np.ndarray, pinned: np.ndarray, params_norm: np.ndarray,
@@ -101,18 +106,10 @@ def node_features(v_frame: np.ndarray, normals: np.ndarray, pinned: np.ndarray, 
 
 
 def edge_features(static: StaticEdges, x: np.ndarray, x_pred: np.ndarray) -> list:
-    """Per level (E_l, len(EDGE_FEATURES)) float32 at positions x (N,3), inertial guess x_pred."""
-    out = []
-    for s, r, ro, rl in zip(static.senders, static.receivers, static.rest_offset, static.rest_length):
-        s, r = s.numpy(), r.numpy()
-        d = x[r] - x[s]
-        L = rl[:, None]
-        dp = x_pred[r] - x_pred[s]
-        f = np.concatenate([d / L, np.linalg.norm(d, axis=1, keepdims=True) / L - 1.0,
-                            np.linalg.norm(dp, axis=1, keepdims=True) / L - 1.0, ro / L,
-                            np.log(L / 0.03)], 1)
-        out.append(f.astype(np.float32))
-    return out
+    """Per level (E_l, len(EDGE_FEATURES)) float32 at positions x (N,3), inertial guess x_pred
+    (N,3) m: offset over rest length (3), strain at x and at x_pred, rest offset over rest
+    length (3), log(rest length / 3 cm); see :mod:`pica_ti.kernels.graph_features`."""
+    return static.kernel(x, x_pred)
 
 
 def body_features(x: np.ndarray, x_pred: np.ndarray, contacts, p0: np.ndarray) -> np.ndarray:

@@ -10,6 +10,12 @@ a per-vertex acceleration in units of VEL_SCALE metres per frame^2.
 The first layer of an edge MLP is split as ``W_e e + (W_s h)[s] + (W_r h)[r]``: the node
 projections are computed once per node instead of once per edge, which cuts that layer's
 cost about threefold on a triangle mesh (6 directed edges per vertex).
+
+Inference (no autograd) can sum messages with a sparse CSR matrix per level (see
+:func:`aggregation_matrix`): at 4879 vertices that sum took 70 us against 650-930 for
+``index_add_`` (28,822 edges, latent 16, 2 threads). Its backward is slower than
+``index_add_``'s (5.7 against 2.3 ms), so training keeps ``index_add_``. Rows are gathered
+with ``index_select``, 3-4x faster than advanced indexing at that size.
 """
 from __future__ import annotations
 
@@ -36,7 +42,22 @@ class EdgeUpdate(nn.Module):
         self.out = nn.Sequential(nn.ReLU(), nn.Linear(latent, latent), nn.LayerNorm(latent))
 
     def forward(self, e, h, s, r):
-        return e + self.out(self.we(e) + self.ws(h)[s] + self.wr(h)[r])
+        return e + self.out(self.we(e) + self.ws(h).index_select(0, s) + self.wr(h).index_select(0, r))
+
+
+def aggregation_matrix(receivers: torch.Tensor, num_nodes: int, dtype=torch.float32) -> torch.Tensor:
+    """Sparse CSR (num_nodes, E) matrix A with A[r_k, k] = 1, so ``A @ e`` sums edge rows e
+    (E,F) of ``dtype`` per receiver as ``index_add_`` does (receivers (E,) long in
+    [0, num_nodes))."""
+    import warnings
+
+    receivers = receivers.long()
+    order = torch.argsort(receivers, stable=True)
+    crow = torch.zeros(num_nodes + 1, dtype=torch.long)
+    crow[1:] = torch.cumsum(torch.bincount(receivers, minlength=num_nodes), 0)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta"
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, order, torch.ones(len(receivers), dtype=dtype), (num_nodes, len(receivers)))
 
 
 class Block(nn.Module):
@@ -48,14 +69,18 @@ class Block(nn.Module):
         self.body = mlp(2 * latent, latent, latent)
         self.node = mlp((levels + 2) * latent, latent, latent)
 
-    def forward(self, h, es, senders, receivers, b, mask):
+    def forward(self, h, es, senders, receivers, b, mask, aggregators=None):
         n = len(h)
         aggs = []
         new_es = []
-        for upd, e, s, r in zip(self.edges, es, senders, receivers):
+        fast = aggregators is not None and not torch.is_grad_enabled()
+        for k, (upd, e, s, r) in enumerate(zip(self.edges, es, senders, receivers)):
             if len(e):
                 e = upd(e, h, s, r)
-                agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
+                if fast:
+                    agg = aggregators[k] @ e
+                else:
+                    agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
             else:
                 agg = h.new_zeros(n, h.shape[1])
             new_es.append(e)
@@ -67,7 +92,9 @@ class Block(nn.Module):
 
 class ClothGNN(nn.Module):
     """The network. forward(node (N,Fn), edges [ (E_l,Fe) per level ], senders, receivers
-    [(E_l,) long per level], body (N,Fb), mask (N,1)) -> acceleration (N,3) in VEL_SCALE units.
+    [(E_l,) long per level], body (N,Fb), mask (N,1), aggregators=None) -> acceleration (N,3)
+    in VEL_SCALE units. aggregators: per level :func:`aggregation_matrix` of its receivers,
+    used when autograd is off (the stepper builds them once per garment).
 
     A graph with fewer levels than ``levels`` passes empty edge sets for the missing ones."""
 
@@ -83,7 +110,7 @@ class ClothGNN(nn.Module):
         self.blocks = nn.ModuleList(Block(latent, levels) for _ in range(steps))
         self.dec = mlp(latent, latent, 3, norm=False)
 
-    def forward(self, node, edges, senders, receivers, body, mask):
+    def forward(self, node, edges, senders, receivers, body, mask, aggregators=None):
         if len(edges) > self.levels:
             raise ValueError(f"graph has {len(edges)} levels, the network {self.levels}")
         edges = list(edges) + [node.new_zeros(0, edges[0].shape[1])] * (self.levels - len(edges))
@@ -93,8 +120,10 @@ class ClothGNN(nn.Module):
         h = self.enc_node(node)
         es = [enc(e) if len(e) else e.new_zeros(0, h.shape[1]) for enc, e in zip(self.enc_edge, edges)]
         b = self.enc_body(body) * mask
+        if aggregators is not None:
+            aggregators = list(aggregators) + [None] * (self.levels - len(aggregators))
         for blk in self.blocks:
-            h, es, b = blk(h, es, senders, receivers, b, mask)
+            h, es, b = blk(h, es, senders, receivers, b, mask, aggregators)
         return self.dec(h)
 
     def num_parameters(self) -> int:

@@ -30,10 +30,11 @@ import torch
 from ..cloth import BodyFrame, ClothModel, ClothState, Stepper
 from ..energy import StepInputs, material_params
 from ..errors import PicaError
+from ..kernels.strain import StrainLimiter
 from .. import mesh_ops
 from . import features as F
 from ..coarse import cluster_labels, coarse_correction, two_grid_cycle
-from .gnn import ClothGNN
+from .gnn import ClothGNN, aggregation_matrix
 from .graph import build_graph
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -69,6 +70,8 @@ class GarmentCache:
         self.params = material_params(model)
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
+        self.limiter = StrainLimiter(model.edges, model.rest_lengths, ~model.pinned)
+        self.aggregators = [aggregation_matrix(r, model.num_vertices) for r in self.static.receivers]
         self.first = True
         self.clusters = None  # coarse-correction clusters (N,), built on first use
         self.cluster_count = 0
@@ -262,14 +265,15 @@ class NeuralStepper(Stepper):
         x_new = prob.x_pred.copy()
         if self.use_network:
             with torch.no_grad():
-                a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask)
+                a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask,
+                             cache.aggregators)
             x_new += F.VEL_SCALE * a.double().numpy()
         x_new[model.pinned] = pin[model.pinned]
         if self.coarse:
             x_new = correct(model, cache, prob.inputs, x_new, self.coarse, self.coarse_iters, self.smooth,
                             self.sweeps, friction_from=prob.x_pred)
         if self.strain_limit:
-            x_new = limit_strain(x_new, model.edges, model.rest_lengths, ~model.pinned, self.strain_limit)
+            x_new = cache.limiter(x_new, self.strain_limit)
         if self.project:
             x_new = project_out(x_new, prob.inputs, 0.5 * self.contact.eps)
         return x_new
@@ -302,32 +306,13 @@ def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.nd
 
 def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, free: np.ndarray, limit: float,
                  iterations: int = 50) -> np.ndarray:
-    """Shorten edges (E,2) longer than ``limit`` x rest length (Provot-style strain limiting):
-    per pass, every over-long edge moves its free endpoints (N,) bool towards each other by
-    its excess, split between them, and each vertex takes the mean of its corrections; it
-    stops once no edge is over. The mean converges slowly where edges pull a vertex apart:
-    10 passes left jump_3g's worst edge at 1.49 of its rest length, 50 take it to 1.35."""
-    x = x.copy()
-    i, j = edges[:, 0], edges[:, 1]
-    wi, wj = free[i].astype(np.float64), free[j].astype(np.float64)
-    ws = wi + wj
-    n = len(x)
-    for _ in range(iterations):
-        d = x[j] - x[i]
-        length = np.linalg.norm(d, axis=1)
-        over = (length > limit * rest_lengths) & (ws > 0)
-        if not over.any():
-            break
-        o = np.nonzero(over)[0]
-        corr = ((length[o] - limit * rest_lengths[o]) / length[o])[:, None] * d[o]
-        delta = np.zeros((n, 3))
-        count = np.zeros(n)
-        for k in range(3):
-            delta[:, k] += np.bincount(i[o], (wi[o] / ws[o]) * corr[:, k], n)
-            delta[:, k] -= np.bincount(j[o], (wj[o] / ws[o]) * corr[:, k], n)
-        count += np.bincount(i[o], wi[o], n) + np.bincount(j[o], wj[o], n)
-        x += delta / np.maximum(count, 1.0)[:, None]
-    return x
+    """Positions (N,3) m with edges (E,2) longer than ``limit`` x rest length shortened
+    (Provot-style strain limiting, up to ``iterations`` passes; free (N,) bool, pinned rows
+    never move; see :mod:`pica_ti.kernels.strain`). The stepper keeps one
+    :class:`~pica_ti.kernels.strain.StrainLimiter` per garment instead of building one per
+    call. The mean pass converges slowly where edges pull a vertex apart: 10 passes left
+    jump_3g's worst edge at 1.49 of its rest length, 50 take it to 1.35."""
+    return StrainLimiter(edges, rest_lengths, free)(x, limit, iterations)
 
 
 def project_out(x: np.ndarray, inputs: StepInputs, margin: float) -> np.ndarray:

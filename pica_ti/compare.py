@@ -56,6 +56,7 @@ METHODS = {
     # the ablation: the same stepper with the network's answer replaced by its base
     "jacobi+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2, use_network=False)),
     "jacobi+cycle4": ("neural", dict(coarse=128, smooth=3, sweeps=4, use_network=False)),
+    "jacobi+c128": ("neural", dict(coarse=128, smooth=0, use_network=False)),  # neural+c128 without the network
     "skinned": ("skinned", {}),
 }
 #: rollout health limits (tests/test_hard_cases.py and the neural rollouts assert the same)
@@ -63,7 +64,7 @@ LIMITS = {"penetration_fraction_max": 0.01, "stretch_max": 1.5}
 
 DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n2", "classical-n1", "classical-2grid",
                    "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
-                   "jacobi+cycle", "jacobi+cycle4", "skinned")
+                   "jacobi+cycle", "jacobi+cycle4", "jacobi+c128", "skinned")
 
 
 def make_method(name: str, substeps, checkpoint=None):

@@ -6,8 +6,9 @@ The backend and the floating-point precision come from one setting: the argument
 checks); ``PICA_TI_THREADS`` caps the CPU backend's threads (default: every core), e.g. 1
 for a background job beside another one, where two threads per core run several times
 slower than one. ``PICA_TI_CLOTH_LOOPS`` (``parallel`` default, ``serial``) makes the cloth
-energy kernels run their loops on one thread (see :func:`cloth_loops_serial`). Kernels ask
-:func:`real` for their float type and call :func:`ensure` first.
+energy kernels run their loops on one thread (see :func:`cloth_loops_serial`).
+``PICA_TI_BLAS_THREADS`` (default 1) caps numpy's BLAS threads (see :func:`limit_blas_threads`).
+Kernels ask :func:`real` for their float type and call :func:`ensure` first.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ ENV_ARCH = "PICA_TI_ARCH"
 ENV_PRECISION = "PICA_TI_PRECISION"
 ENV_THREADS = "PICA_TI_THREADS"
 ENV_CLOTH_LOOPS = "PICA_TI_CLOTH_LOOPS"
+ENV_BLAS_THREADS = "PICA_TI_BLAS_THREADS"
 
 
 @dataclass(frozen=True)
@@ -80,6 +82,24 @@ def cloth_loops_serial() -> bool:
     return mode == "serial" and ensure().arch == "cpu"
 
 
+def limit_blas_threads() -> int | None:
+    """Cap numpy's BLAS thread pool at ``$PICA_TI_BLAS_THREADS`` (default 1; ``all``: leave
+    it). The steppers' BLAS calls are small (skinning's (N,J) x (J,12) product, a 384x384
+    solve), but OpenBLAS's idle workers spin for about 0.1 s after each threaded call and take
+    a core from Taichi's and torch's threads. At 4879 vertices on this 2-core VM the neural
+    stepper took 157-163 ms a frame with the default pool and 88-111 with one thread. Returns
+    the cap set (None: left alone)."""
+    value = os.environ.get(ENV_BLAS_THREADS, "").strip().lower() or "1"
+    if value == "all":
+        return None
+    if not value.isdigit() or int(value) < 1:
+        raise PicaError(f"${ENV_BLAS_THREADS} must be a positive integer or 'all', got {value!r}")
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=int(value), user_api="blas")
+    return int(value)
+
+
 def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig:
     """Initialise Taichi (idempotent); re-initialises only when the setting changes.
 
@@ -95,6 +115,7 @@ def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig
     ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan}[cfg.arch]
     ti_float = ti.f64 if cfg.precision == "f64" else ti.f32
     threads = cpu_threads()
+    limit_blas_threads()
     extra = {} if threads is None else {"cpu_max_num_threads": threads}
     ti.init(arch=ti_arch, default_fp=ti_float, default_ip=ti.i32, log_level=ti.WARN, offline_cache=True, **extra)
     got = ti.lang.impl.current_cfg().arch

@@ -230,7 +230,9 @@ def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     ("ENV_THREADS", "cpu_threads", "-1", "PICA_TI_THREADS must be a positive"),
     ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "", False), ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "parallel", False),
     ("ENV_CLOTH_LOOPS", "cloth_loops_serial", " Serial ", True),
-    ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "threads", "PICA_TI_CLOTH_LOOPS must be 'parallel' or 'serial'")])
+    ("ENV_CLOTH_LOOPS", "cloth_loops_serial", "threads", "PICA_TI_CLOTH_LOOPS must be 'parallel' or 'serial'"),
+    ("ENV_BLAS_THREADS", "limit_blas_threads", "", 1), ("ENV_BLAS_THREADS", "limit_blas_threads", " ALL", None),
+    ("ENV_BLAS_THREADS", "limit_blas_threads", "0", "PICA_TI_BLAS_THREADS must be a positive integer or 'all'")])
 def test_runtime_environment_settings(monkeypatch, env, read, value, expected):
     """The CPU thread cap and the cloth loop mode read from the environment; a bad value is
     a PicaError naming the variable (``expected`` a string: the message)."""
@@ -241,3 +243,13 @@ def test_runtime_environment_settings(monkeypatch, env, read, value, expected):
     else:
         got = getattr(runtime, read)()
         assert got == expected and type(got) is type(expected)
+
+
+def test_blas_pool_is_capped_after_init():
+    """After the runtime starts, numpy's BLAS pool runs one thread (the default cap), so its
+    idle workers cannot spin beside Taichi's and torch's."""
+    from threadpoolctl import threadpool_info
+
+    runtime.ensure()
+    pools = [p for p in threadpool_info() if p["user_api"] == "blas"]
+    assert pools and all(p["num_threads"] == 1 for p in pools), pools

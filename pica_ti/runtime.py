@@ -84,19 +84,27 @@ def cloth_loops_serial() -> bool:
 
 def limit_blas_threads() -> int | None:
     """Cap numpy's BLAS thread pool at ``$PICA_TI_BLAS_THREADS`` (default 1; ``all``: leave
-    it). The steppers' BLAS calls are small (skinning's (N,J) x (J,12) product, a 384x384
-    solve), but OpenBLAS's idle workers spin for about 0.1 s after each threaded call and take
-    a core from Taichi's and torch's threads. At 4879 vertices on this 2-core VM the neural
-    stepper took 157-163 ms a frame with the default pool and 88-111 with one thread. Returns
-    the cap set (None: left alone)."""
+    it). A process-wide side effect: every BLAS library loaded at the time except those
+    inside torch's package (whose matmuls the network needs) is capped. The steppers' BLAS
+    calls are small (skinning's (N,J) x (J,12) product, a 384x384 solve), but OpenBLAS's
+    idle workers spin for about 0.1 s after each threaded call and take a core from Taichi's
+    and torch's threads. At 4879 vertices on this 2-core VM the neural stepper took 148-181
+    ms a frame with the default pool and 88-118 with one thread (3 alternating rounds).
+    Returns the cap set (None: left alone)."""
     value = os.environ.get(ENV_BLAS_THREADS, "").strip().lower() or "1"
     if value == "all":
         return None
     if not value.isdigit() or int(value) < 1:
         raise PicaError(f"${ENV_BLAS_THREADS} must be a positive integer or 'all', got {value!r}")
-    from threadpoolctl import threadpool_limits
+    from pathlib import Path
 
-    threadpool_limits(limits=int(value), user_api="blas")
+    from threadpoolctl import ThreadpoolController
+
+    torch_dir = str(Path(torch.__file__).resolve().parent)
+    ctl = ThreadpoolController()
+    for lib in ctl.lib_controllers:
+        if lib.user_api == "blas" and not str(Path(lib.filepath).resolve()).startswith(torch_dir):
+            lib.set_num_threads(int(value))
     return int(value)
 
 

@@ -103,7 +103,8 @@ def test_sparse_message_sums_match_index_add():
     torch.manual_seed(1)
     n = 7
     g = build_graph(grid(n), n * n, max_levels=2, target_diameter=4)
-    net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), 16, 3, 2).double()
+    assert len(g.senders) == 2
+    net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), 16, 3, 3).double()
     N = n * n
     S = [torch.as_tensor(s) for s in g.senders]
     R = [torch.as_tensor(r) for r in g.receivers]
@@ -118,7 +119,10 @@ def test_sparse_message_sums_match_index_add():
     with torch.no_grad():
         fast = net(*args, A)
         slow = net(*args)
+        fast32 = net(*args, [aggregation_matrix(r, N) for r in R])  # the stepper's float32 matrices
+    # the network has 3 levels, the graph 2: the missing level is empty on both paths
     torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fast32, slow, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(trained.detach(), slow, rtol=1e-12, atol=1e-12)
 
 
@@ -142,6 +146,8 @@ def test_edge_feature_kernel_matches_numpy(tiny_setup):
                               (model.rest[r] - model.rest[s]) / L, np.log(L / 0.03)], 1)
         assert f.dtype == np.float32 and f.shape == (len(s), len(F.EDGE_FEATURES))
         np.testing.assert_allclose(f, ref, rtol=2e-6, atol=1e-6)
+    with pytest.raises(PicaError, match=r"x_pred must have shape \(%d, 3\)" % model.num_vertices):
+        F.edge_features(static, x, xp[:-1])
 
 
 def _save_ckpt(path, net, **over):
@@ -478,18 +484,21 @@ def test_strain_limiting_shortens_over_long_edges_and_keeps_pins():
 
 
 def _limit_strain_numpy(x, edges, rest, free, limit, iterations):
-    """Dense numpy reference of one Jacobi-mean strain-limiting loop (the pre-Taichi code)."""
+    """Dense numpy reference of one Jacobi-mean strain-limiting loop (the pre-Taichi code):
+    (positions, passes that moved vertices)."""
     x = x.copy()
     i, j = edges[:, 0], edges[:, 1]
     wi, wj = free[i].astype(float), free[j].astype(float)
     ws = wi + wj
     n = len(x)
+    passes = 0
     for _ in range(iterations):
         d = x[j] - x[i]
         length = np.linalg.norm(d, axis=1)
         o = np.nonzero((length > limit * rest) & (ws > 0))[0]
         if not len(o):
             break
+        passes += 1
         corr = ((length[o] - limit * rest[o]) / length[o])[:, None] * d[o]
         delta = np.zeros((n, 3))
         for k in range(3):
@@ -497,7 +506,7 @@ def _limit_strain_numpy(x, edges, rest, free, limit, iterations):
             delta[:, k] -= np.bincount(j[o], (wj[o] / ws[o]) * corr[:, k], n)
         count = np.bincount(i[o], wi[o], n) + np.bincount(j[o], wj[o], n)
         x += delta / np.maximum(count, 1.0)[:, None]
-    return x
+    return x, passes
 
 
 @pytest.mark.parametrize("serial", [True, False])
@@ -512,12 +521,15 @@ def test_strain_limiter_kernels_match_numpy_reference(serial, tiny_setup):
     x = m.rest + np.random.default_rng(3).normal(scale=0.01, size=m.rest.shape)
     lim = StrainLimiter(m.edges, m.rest_lengths, free)
     lim.serial = serial
-    for it in (1, 3, 50):
-        ref = _limit_strain_numpy(x, m.edges, m.rest_lengths, free, 1.1, it)
+    for it in (1, 3, 400):
+        ref, passes = _limit_strain_numpy(x, m.edges, m.rest_lengths, free, 1.1, it)
         got = lim(x, 1.1, it)
         np.testing.assert_allclose(got, ref, atol=1e-12, rtol=0)
-        assert lim.last_passes == it or (it == 50 and lim.last_passes < 50)
+        assert lim.last_passes == passes
+    assert lim.last_passes == 400  # this case never quite meets the limit: the cap holds
     assert np.abs(got - x).max() > 1e-3  # it did move vertices
     np.testing.assert_array_equal(got[m.pinned], x[m.pinned])
+    np.testing.assert_array_equal(lim(m.rest, 1.1, 50), m.rest)  # nothing over: no pass moves
+    assert lim.last_passes == 0
     with pytest.raises(PicaError, match=r"positions must have shape"):
         lim(x[:-1], 1.1)

@@ -245,11 +245,16 @@ def test_runtime_environment_settings(monkeypatch, env, read, value, expected):
         assert got == expected and type(got) is type(expected)
 
 
-def test_blas_pool_is_capped_after_init():
-    """After the runtime starts, numpy's BLAS pool runs one thread (the default cap), so its
-    idle workers cannot spin beside Taichi's and torch's."""
-    from threadpoolctl import threadpool_info
+def test_blas_pool_cap_lowers_numpys_pool_and_leaves_torch(monkeypatch):
+    """limit_blas_threads takes numpy's BLAS pool from 2 threads to the default cap of 1
+    (the runtime calls it at init), and leaves torch's threads alone."""
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    runtime.ensure()
+    monkeypatch.delenv(runtime.ENV_BLAS_THREADS, raising=False)
+    torch_threads = torch.get_num_threads()
+    threadpool_limits(limits=2, user_api="blas")
+    assert all(p["num_threads"] == 2 for p in threadpool_info() if p["user_api"] == "blas")
+    assert runtime.limit_blas_threads() == 1
     pools = [p for p in threadpool_info() if p["user_api"] == "blas"]
     assert pools and all(p["num_threads"] == 1 for p in pools), pools
+    assert torch.get_num_threads() == torch_threads

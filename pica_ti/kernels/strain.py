@@ -10,7 +10,8 @@ Per-edge corrections are written per edge and gathered per vertex through a CSR 
 list, so no float atomics are needed. On the CPU backend all passes run in one serial
 kernel: one pass over a 5k-vertex garment (15k edges) costs less than the 150-250 us this
 VM's Taichi spends dispatching one parallel loop, and 50 passes would launch 100 of them.
-On a GPU each pass is two parallel loops. Positions are float64 whatever the runtime
+On a GPU each pass is two parallel loops (on a many-core CPU those might win too; the
+choice is made by the backend only). Positions are float64 whatever the runtime
 precision: the safeguard edits the stepper's float64 state in place of a solver, and
 rounding it to float32 would move every vertex by up to 1e-7 of its coordinate.
 """
@@ -103,6 +104,8 @@ class StrainLimiter:
         rest = np.asarray(rest_lengths, dtype=np.float64)
         free = np.asarray(free, dtype=bool)
         n = len(free)
+        if not np.issubdtype(edges.dtype, np.integer):
+            raise PicaError(f"strain limiter: edges must hold integer vertex indices, got dtype {edges.dtype}")
         if edges.ndim != 2 or edges.shape[1] != 2 or len(edges) == 0:
             raise PicaError(f"strain limiter: edges must be a non-empty (E, 2) array, got shape {edges.shape}")
         if rest.shape != (len(edges),) or not np.all(np.isfinite(rest)) or not np.all(rest > 0):

@@ -72,13 +72,13 @@ def symlog(a: np.ndarray) -> np.ndarray:
 @dataclass
 class StaticEdges:
     """Per-level rest data of a graph: rest offsets (E_l,3) m and lengths (E_l,) m, and the
-    Taichi kernel that builds the edge features from them."""
+    :class:`~pica_ti.kernels.graph_features.EdgeFeatures` that builds the edge features."""
 
     senders: list
     receivers: list
     rest_offset: list
     rest_length: list
-    kernel: object = None
+    features: object
 
     @staticmethod
     def of(graph, rest: np.ndarray) -> "StaticEdges":
@@ -91,7 +91,7 @@ class StaticEdges:
             lens.append(np.linalg.norm(d, axis=1))
         return StaticEdges([torch.as_tensor(s) for s in graph.senders],
                            [torch.as_tensor(r) for r in graph.receivers], offs, lens,
-                           EdgeFeatures(graph.senders, graph.receivers, offs, lens))
+                           EdgeFeatures(graph.senders, graph.receivers, offs, lens, len(rest)))
 
 
 def node_features(v_frame: np.ndarray, normals: np.ndarray, pinned: np.ndarray, params_norm: np.ndarray,
@@ -109,7 +109,7 @@ def edge_features(static: StaticEdges, x: np.ndarray, x_pred: np.ndarray) -> lis
     """Per level (E_l, len(EDGE_FEATURES)) float32 at positions x (N,3), inertial guess x_pred
     (N,3) m: offset over rest length (3), strain at x and at x_pred, rest offset over rest
     length (3), log(rest length / 3 cm); see :mod:`pica_ti.kernels.graph_features`."""
-    return static.kernel(x, x_pred)
+    return static.features(x, x_pred)
 
 
 def body_features(x: np.ndarray, x_pred: np.ndarray, contacts, p0: np.ndarray) -> np.ndarray:

@@ -78,7 +78,8 @@ class Block(nn.Module):
             if len(e):
                 e = upd(e, h, s, r)
                 if fast:
-                    agg = aggregators[k] @ e
+                    A = aggregators[k]
+                    agg = (A if A.dtype == e.dtype else A.to(e.dtype)) @ e
                 else:
                     agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
             else:

@@ -70,11 +70,27 @@ class GarmentCache:
         self.params = material_params(model)
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
-        self.limiter = StrainLimiter(model.edges, model.rest_lengths, ~model.pinned)
-        self.aggregators = [aggregation_matrix(r, model.num_vertices) for r in self.static.receivers]
+        self._limiter = None
+        self._aggregators = None
         self.first = True
         self.clusters = None  # coarse-correction clusters (N,), built on first use
         self.cluster_count = 0
+        self.num_vertices = model.num_vertices
+        self._strain_args = (model.edges, model.rest_lengths, ~model.pinned)
+
+    @property
+    def limiter(self) -> StrainLimiter:
+        """The garment's strain limiter (built on first use: training never limits)."""
+        if self._limiter is None:
+            self._limiter = StrainLimiter(*self._strain_args)
+        return self._limiter
+
+    @property
+    def aggregators(self) -> list:
+        """Per graph level the network's inference message-sum matrix (built on first use)."""
+        if self._aggregators is None:
+            self._aggregators = [aggregation_matrix(r, self.num_vertices) for r in self.static.receivers]
+        return self._aggregators
 
 
 def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
@@ -310,8 +326,9 @@ def limit_strain(x: np.ndarray, edges: np.ndarray, rest_lengths: np.ndarray, fre
     (Provot-style strain limiting, up to ``iterations`` passes; free (N,) bool, pinned rows
     never move; see :mod:`pica_ti.kernels.strain`). The stepper keeps one
     :class:`~pica_ti.kernels.strain.StrainLimiter` per garment instead of building one per
-    call. The mean pass converges slowly where edges pull a vertex apart: 10 passes left
-    jump_3g's worst edge at 1.49 of its rest length, 50 take it to 1.35."""
+    call; this one builds its Taichi buffers every call and needs at least one edge. The mean
+    pass converges slowly where edges pull a vertex apart: 10 passes left jump_3g's worst
+    edge at 1.49 of its rest length, 50 take it to 1.35."""
     return StrainLimiter(edges, rest_lengths, free)(x, limit, iterations)
 
 

@@ -124,6 +124,12 @@ def test_sparse_message_sums_match_index_add():
     torch.testing.assert_close(fast, slow, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(fast32, slow, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(trained.detach(), slow, rtol=1e-12, atol=1e-12)
+    net32 = net.float()  # the stepper's precision: the same sums in another order
+    args32 = [a.float() if torch.is_tensor(a) and a.is_floating_point() else
+              [t.float() if t.is_floating_point() else t for t in a] if isinstance(a, list) else a for a in args]
+    with torch.no_grad():
+        torch.testing.assert_close(net32(*args32, [aggregation_matrix(r, N) for r in R]), net32(*args32),
+                                   rtol=1e-4, atol=1e-5)
 
 
 def test_edge_feature_kernel_matches_numpy(tiny_setup):

@@ -44,6 +44,19 @@ class EdgeUpdate(nn.Module):
     def forward(self, e, h, s, r):
         return e + self.out(self.we(e) + self.ws(h).index_select(0, s) + self.wr(h).index_select(0, r))
 
+    def infer(self, e, h, s, r):
+        """forward without autograd and with fewer passes over the (E, latent) arrays: the
+        first layer's bias joins the per-node sender projection, the edge term and the
+        residual are added in place (same sums, another order)."""
+        z = torch.addmm(self.we.bias, h, self.ws.weight.t()).index_select(0, s)
+        z.add_(self.wr(h).index_select(0, r))
+        z.addmm_(e, self.we.weight.t())
+        z.relu_()
+        lin, ln = self.out[1], self.out[2]
+        y = torch.nn.functional.layer_norm(torch.addmm(lin.bias, z, lin.weight.t()), ln.normalized_shape,
+                                           ln.weight, ln.bias, ln.eps)
+        return y.add_(e)
+
 
 def aggregation_matrix(receivers: torch.Tensor, num_nodes: int, dtype=torch.float32) -> torch.Tensor:
     """Sparse CSR (num_nodes, E) matrix A with A[r_k, k] = 1, so ``A @ e`` sums edge rows e
@@ -76,7 +89,7 @@ class Block(nn.Module):
         fast = aggregators is not None and not torch.is_grad_enabled()
         for k, (upd, e, s, r) in enumerate(zip(self.edges, es, senders, receivers)):
             if len(e):
-                e = upd(e, h, s, r)
+                e = upd.infer(e, h, s, r) if fast else upd(e, h, s, r)
                 if fast:
                     A = aggregators[k]
                     agg = (A if A.dtype == e.dtype else A.to(e.dtype)) @ e

@@ -31,24 +31,22 @@ def _edge_features(x: ti.types.ndarray(dtype=VEC3, ndim=1), xp: ti.types.ndarray
 
 
 class EdgeFeatures:
-    """Edge features of a multi-level graph over num_nodes vertices: senders, receivers (per
-    level (E_l,) int), rest offsets (per level (E_l,3) m) and rest lengths (per level (E_l,)
-    m > 0). Call it
-    with positions x and the inertial guess x_pred (N,3) m; it returns per level a float32
-    (E_l, 9) array (row blocks of one new array)."""
+    """Edge features of a multi-level graph: senders, receivers (per level (E_l,) int) and
+    the rest positions (N,3) m. Called with positions x and the inertial guess x_pred (N,3)
+    m, it returns per level a float32 (E_l, 9) array (row blocks of one new array)."""
 
-    def __init__(self, senders, receivers, rest_offset, rest_length, num_nodes: int):
+    def __init__(self, senders, receivers, rest: np.ndarray):
         runtime.ensure()
-        self.n = int(num_nodes)
-        counts = [len(s) for s in senders]
-        self.bounds = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+        rest = np.asarray(rest, np.float64)
+        self.n = len(rest)
+        self.bounds = np.concatenate([[0], np.cumsum([len(s) for s in senders])]).astype(int)
         ends = np.concatenate([np.stack([np.asarray(s), np.asarray(r)], 1) for s, r in zip(senders, receivers)]
                               or [np.zeros((0, 2), np.int64)])
         if len(ends) and (ends.min() < 0 or ends.max() >= self.n):
             raise PicaError(f"edge features: edge ends must lie in [0, {self.n}), got [{ends.min()}, {ends.max()}]")
+        offs = rest[ends[:, 1]] - rest[ends[:, 0]]
+        L = np.linalg.norm(offs, axis=1)
         ends = ends.astype(np.int32)
-        L = np.concatenate([np.asarray(length, np.float64) for length in rest_length])
-        offs = np.concatenate([np.asarray(o, np.float64) for o in rest_offset])
         self.static = np.concatenate([offs / L[:, None], np.log(L / 0.03)[:, None]], 1).astype(np.float32)
         E = max(len(L), 1)
         self._ends = ti.ndarray(ti.types.vector(2, ti.i32), shape=E)
@@ -57,16 +55,13 @@ class EdgeFeatures:
             self._ends.from_numpy(ends)
             self._rest.from_numpy(L)
         self._out = ti.ndarray(ti.f32, shape=(E, 9))
-        self._x = None
-        self._xp = None
+        self._x = ti.ndarray(VEC3, shape=max(self.n, 1))
+        self._xp = ti.ndarray(VEC3, shape=max(self.n, 1))
 
     def __call__(self, x: np.ndarray, x_pred: np.ndarray) -> list:
         for name, a in (("x", x), ("x_pred", x_pred)):
             if np.shape(a) != (self.n, 3):
                 raise PicaError(f"edge features: {name} must have shape ({self.n}, 3), got {np.shape(a)}")
-        if self._x is None:
-            self._x = ti.ndarray(VEC3, shape=self.n)
-            self._xp = ti.ndarray(VEC3, shape=self.n)
         self._x.from_numpy(np.ascontiguousarray(x, dtype=np.float64))
         self._xp.from_numpy(np.ascontiguousarray(x_pred, dtype=np.float64))
         _edge_features(self._x, self._xp, self._ends, self._rest, self._out)

@@ -71,27 +71,22 @@ def symlog(a: np.ndarray) -> np.ndarray:
 
 @dataclass
 class StaticEdges:
-    """Per-level rest data of a graph: rest offsets (E_l,3) m and lengths (E_l,) m, and the
-    :class:`~pica_ti.kernels.graph_features.EdgeFeatures` that builds the edge features."""
+    """Per-level edge ends of a graph (torch long tensors, the network's senders and
+    receivers) and the :class:`~pica_ti.kernels.graph_features.EdgeFeatures` that builds the
+    edge features from them and the rest positions."""
 
     senders: list
     receivers: list
-    rest_offset: list
-    rest_length: list
     features: object
 
     @staticmethod
     def of(graph, rest: np.ndarray) -> "StaticEdges":
+        """The static edge data of ``graph`` at rest positions (N,3) m."""
         from ..kernels.graph_features import EdgeFeatures
 
-        offs, lens = [], []
-        for s, r in zip(graph.senders, graph.receivers):
-            d = rest[r] - rest[s]
-            offs.append(d)
-            lens.append(np.linalg.norm(d, axis=1))
         return StaticEdges([torch.as_tensor(s) for s in graph.senders],
-                           [torch.as_tensor(r) for r in graph.receivers], offs, lens,
-                           EdgeFeatures(graph.senders, graph.receivers, offs, lens, len(rest)))
+                           [torch.as_tensor(r) for r in graph.receivers],
+                           EdgeFeatures(graph.senders, graph.receivers, rest))
 
 
 def node_features(v_frame: np.ndarray, normals: np.ndarray, pinned: np.ndarray, params_norm: np.ndarray,

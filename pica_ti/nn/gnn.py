@@ -88,13 +88,13 @@ class Block(nn.Module):
         new_es = []
         fast = aggregators is not None and not torch.is_grad_enabled()
         for k, (upd, e, s, r) in enumerate(zip(self.edges, es, senders, receivers)):
-            if len(e):
-                e = upd.infer(e, h, s, r) if fast else upd(e, h, s, r)
-                if fast:
-                    A = aggregators[k]
-                    agg = (A if A.dtype == e.dtype else A.to(e.dtype)) @ e
-                else:
-                    agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
+            if len(e) and fast:
+                e = upd.infer(e, h, s, r)
+                A = aggregators[k]
+                agg = (A if A.dtype == e.dtype else A.to(e.dtype)) @ e
+            elif len(e):
+                e = upd(e, h, s, r)
+                agg = torch.zeros(n, e.shape[1], dtype=e.dtype).index_add_(0, r, e)
             else:
                 agg = h.new_zeros(n, h.shape[1])
             new_es.append(e)

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SceneError
+from pica_ti.errors import SceneError
 
 
 @dataclass

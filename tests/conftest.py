@@ -12,7 +12,7 @@ os.environ.setdefault("PICA_TI_ARCH", "cpu")
 @pytest.fixture(scope="session")
 def body():
     """The default scene's body: Anny at the 1.2k-vertex topology."""
-    from pica_ti.body import load_anny
+    from pica_ti.body.rig import load_anny
 
     return load_anny({}, "notoes_collapse10pc")
 
@@ -21,8 +21,8 @@ def body():
 def tiny_subject(tmp_path_factory):
     """A synthetic subject shared by the subject and fit tests: the default scene, 3 ring
     views (cam01 held out), 3 frames, 48x40 pixels (about 17 s to make)."""
-    from pica_ti.scene import load_scene
-    from pica_ti.synth import make_subject
+    from pica_ti.sim.scene import load_scene
+    from pica_ti.avatar.synth import make_subject
 
     out = tmp_path_factory.mktemp("subject") / "tiny"
     make_subject(load_scene("default"), out, 3, 1, (48, 40), 3, supersample=2, progress=False)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from pica_ti.avatar import build_avatar
-from pica_ti.fit import FitConfig, _groups, step_losses
-from pica_ti.garment import transfer_weights
-from pica_ti.subject import load_subject
+from pica_ti.avatar.model import build_avatar
+from pica_ti.avatar.fit import FitConfig, _groups, step_losses
+from pica_ti.cloth.garment import transfer_weights
+from pica_ti.avatar.subject import load_subject
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +30,7 @@ def test_initial_avatar_is_the_posed_template(avatar):
     # clothing weights start at the nearest body point's weights (up to the 1e-5 floor)
     w0 = torch.from_numpy(transfer_weights(av.cloth_rest.numpy().astype(np.float64), body))
     assert torch.allclose(av.cloth_weights(), w0, atol=2e-3)
-    from pica_ti.body import linear_blend_skinning
+    from pica_ti.body.rig import linear_blend_skinning
 
     want_cloth = linear_blend_skinning(av.cloth_rest, w0, body.transforms(rot, tr))[0]
     assert (c - want_cloth).norm(dim=1).max() < 2e-3   # metres

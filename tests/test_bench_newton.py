@@ -5,9 +5,9 @@ import pytest
 
 pytest.importorskip("newton")
 
-from pica_ti.bench_newton import body_free, build_newton_model, newton_arrays  # noqa: E402
-from pica_ti.cloth import ClothModel  # noqa: E402
-from pica_ti.garment import Material  # noqa: E402
+from pica_ti.bench.newton import body_free, build_newton_model, newton_arrays  # noqa: E402
+from pica_ti.cloth.model import ClothModel  # noqa: E402
+from pica_ti.cloth.garment import Material  # noqa: E402
 
 
 def _sheet(n=5, h=0.05):
@@ -76,7 +76,7 @@ def test_newton_model_matches_cloth_model(solver):
 def test_newton_frame_moves_pins_and_falls():
     """One frame: pins land on their targets; a free vertex falls by about g dt^2 (implicit
     Euler from rest) and no further."""
-    from pica_ti.bench_newton import NewtonCloth
+    from pica_ti.bench.newton import NewtonCloth
 
     m = _sheet()
     m.material.stretch = 1e-3  # nearly free particles

@@ -5,10 +5,10 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from pica_ti.body import (PART_NAMES, BodyModel, forward_kinematics, linear_blend_skinning, load_anny,
+from pica_ti.body.rig import (PART_NAMES, BodyModel, forward_kinematics, linear_blend_skinning, load_anny,
                           load_body_file, rotvec_to_matrix, vertex_normals)
 from pica_ti.errors import SceneError
-from pica_ti import mesh_ops
+from pica_ti.mesh import ops as mesh_ops
 
 
 def toy_rig():

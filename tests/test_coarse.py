@@ -12,12 +12,13 @@ import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pica_ti import mesh_ops, runtime
-from pica_ti.cloth import ClothModel
-from pica_ti.energy import GRAVITY, ContactSet, StepInputs
-from pica_ti.garment import Material
+from pica_ti import runtime
+from pica_ti.mesh import ops as mesh_ops
+from pica_ti.cloth.model import ClothModel
+from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
+from pica_ti.cloth.garment import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.coarse import (_GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
+from pica_ti.cloth.twogrid import (_GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
                             two_grid_cycle)
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder

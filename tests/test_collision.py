@@ -9,7 +9,7 @@ import torch  # noqa: E402
 
 from pica_ti import runtime  # noqa: E402
 from pica_ti.errors import PicaError  # noqa: E402
-from pica_ti.geometry import TriangleMeshQuery  # noqa: E402
+from pica_ti.mesh.query import TriangleMeshQuery  # noqa: E402
 from pica_ti.kernels import collision as col_mod  # noqa: E402
 from pica_ti.kernels.collision import (BodyCollider, CollisionPenalty, collision_energy,  # noqa: E402
                                        collision_penalty)

@@ -73,7 +73,7 @@ def test_front_analysis_against_a_brute_force_reading():
     """A hand-built report: a row is behind a classical setting exactly when that setting is at
     least as fast and as accurate and strictly better in one; the within-limits list drops
     settings whose rollouts fail the limits; non-classical rows never dominate."""
-    from pica_ti.compare import LIMITS, METHODS, front_analysis
+    from pica_ti.bench.compare import LIMITS, METHODS, front_analysis
 
     def row(ms, err, pen=0.0, stretch=1.1, nan=False):
         return {"ms_per_frame": ms, "step_err_mean_mm": err, "penetration_fraction_max": pen,

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from pica_ti import runtime
-from pica_ti.cloth import ClothModel, dihedral_angles, hinges_of
-from pica_ti.energy import ContactSet, StepInputs, TERMS, energy_terms_torch, material_params
-from pica_ti.garment import Material
+from pica_ti.cloth.model import ClothModel, dihedral_angles, hinges_of
+from pica_ti.cloth.energy import ContactSet, StepInputs, TERMS, energy_terms_torch, material_params
+from pica_ti.cloth.garment import Material
 from pica_ti.kernels.energy import ClothKernels, IncrementalPotential
 
 F64 = runtime.ensure().precision == "f64"

@@ -1,7 +1,7 @@
 import meshio
 import numpy as np
 
-from pica_ti.export import read_xdmf_sequence, write_frame_meshes, write_xdmf_sequence
+from pica_ti.io import read_xdmf_sequence, write_frame_meshes, write_xdmf_sequence
 
 
 def test_xdmf_round_trip(tmp_path):

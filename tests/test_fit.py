@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from pica_ti.avatar import avatar_from_checkpoint, build_avatar
-from pica_ti.fit import FitConfig, evaluate, fit
-from pica_ti.subject import load_subject
+from pica_ti.avatar.model import avatar_from_checkpoint, build_avatar
+from pica_ti.avatar.fit import FitConfig, evaluate, fit
+from pica_ti.avatar.subject import load_subject
 
 ROOT = Path(__file__).resolve().parent.parent
 ITERS = 150
@@ -80,8 +80,8 @@ def test_resume_after_an_interrupt_continues_exactly(subject, tmp_path):
 def test_label_rendering_matches_the_dense_reference(fitted, subject):
     """The avatar's clothing-label image (Eq. 12) from the Taichi splatter against the dense
     torch reference renderer, same Gaussians; and it lies where the true clothing label is."""
-    from pica_ti.render import render
-    from pica_ti.splat_reference import render_reference
+    from pica_ti.splat.render import render
+    from pica_ti.splat.reference import render_reference
 
     av = fitted[0]
     v = subject.split()[1][0]
@@ -111,7 +111,7 @@ def test_fit_tool_writes_its_outputs(tiny_subject, tmp_path):
     assert np.mean(m["per_view"]["cam01"]["psnr_per_frame"]) == pytest.approx(m["psnr"], abs=1e-2)
     assert 0 < m["ssim"] <= 1
     assert sorted(p.name for p in (out / "heldout").iterdir()) == ["cam01_0000.png", "cam01_0001.png", "cam01_0002.png"]
-    from pica_ti.export import read_xdmf_sequence
+    from pica_ti.io import read_xdmf_sequence
 
     times, X, cells, _ = read_xdmf_sequence(out / "meshes.xdmf")
     assert X.shape[0] == 3 and np.isfinite(X).all()

@@ -2,10 +2,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from pica_ti import mesh_ops
+from pica_ti.mesh import ops as mesh_ops
 from pica_ti.errors import MeshError, SceneError
-from pica_ti.garment import MIN_CLEARANCE, TEMPLATES, load_garment_mesh, make_template, transfer_weights
-from pica_ti.geometry import TriangleMeshQuery
+from pica_ti.cloth.garment import MIN_CLEARANCE, TEMPLATES, load_garment_mesh, make_template, transfer_weights
+from pica_ti.mesh.query import TriangleMeshQuery
 
 # boundary loops each template must have: skirt/dress waist+hem; pants waist+2 ankles;
 # t-shirt collar+hem+2 sleeves

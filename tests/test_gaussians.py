@@ -21,10 +21,10 @@ import trimesh
 from pica_ti import runtime
 from pica_ti.cameras import Camera, look_at
 from pica_ti.errors import PicaError
-from pica_ti.gaussians import (K_MAX, PLY_FIELDS, SH_C0, MeshGaussians, anchor_barycentrics, gaussians_per_face,
+from pica_ti.splat.gaussians import (K_MAX, PLY_FIELDS, SH_C0, MeshGaussians, anchor_barycentrics, gaussians_per_face,
                                mesh_gaussians, read_3dgs_ply, rotmat_to_quat, write_3dgs_ply)
-from pica_ti.render import render
-from pica_ti.splat_reference import quat_to_rotmat_reference, render_reference
+from pica_ti.splat.render import render
+from pica_ti.splat.reference import quat_to_rotmat_reference, render_reference
 
 DT = torch.float64
 EQUI = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, math.sqrt(3) / 2]])

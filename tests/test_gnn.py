@@ -191,10 +191,10 @@ def tiny_setup(body):
     """A coarse skirt on the default body, two body frames of a walk."""
     import torch as T
 
-    from pica_ti.body import linear_blend_skinning
-    from pica_ti.cloth import BodyFrame, ClothModel
-    from pica_ti.garment import Material, make_template
-    from pica_ti.motion import make_motion
+    from pica_ti.body.rig import linear_blend_skinning
+    from pica_ti.cloth.model import BodyFrame, ClothModel
+    from pica_ti.cloth.garment import Material, make_template
+    from pica_ti.body.motion import make_motion
 
     g = make_template("skirt", body, {"edge_length": 0.06, "length": 0.3}, Material(), "skirt")
     model = ClothModel.from_garment(g)
@@ -210,7 +210,7 @@ def tiny_setup(body):
 def test_committed_checkpoints_load_and_step(tiny_setup, name):
     """Each committed checkpoint matches this code's layout and architecture and gives a
     finite step that lowers the energy below the inertial guess's."""
-    from pica_ti.cloth import ClothState
+    from pica_ti.cloth.model import ClothState
     from pica_ti.nn.stepper import WEIGHTS_DIR, NeuralStepper, step_problem
 
     model, frames = tiny_setup
@@ -232,7 +232,7 @@ def test_committed_checkpoints_load_and_step(tiny_setup, name):
 
 
 def test_untrained_parameters_warn_and_a_floating_garment_is_refused(tiny_setup):
-    from pica_ti.cloth import BodyFrame, ClothModel, ClothState
+    from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
     from pica_ti.nn.stepper import NeuralStepper
 
     model, frames = tiny_setup
@@ -373,7 +373,7 @@ def test_pool_specs_jitter_the_training_motions_only_when_asked():
     """motion_jitter 0 keeps the committed pool's specs (no parameters drawn); 0.3 draws each
     training motion's parameters within 30% of their defaults and bounds, and the motion
     generator accepts them; the validation motions stay at their defaults."""
-    from pica_ti.motion import make_motion, motion_params
+    from pica_ti.body.motion import make_motion, motion_params
     from pica_ti.nn.train import TrainConfig, pool_specs
 
     plain_train, plain_val = pool_specs(TrainConfig(motion_jitter=0.0))
@@ -410,7 +410,7 @@ def test_bad_coarse_settings_are_named(opts, message):
 def test_the_ablation_without_the_network_ignores_the_checkpoint(tiny_setup):
     """use_network=False steps from the network's base alone: the same answer whichever
     checkpoint is loaded, and not the answer with the network."""
-    from pica_ti.cloth import ClothState
+    from pica_ti.cloth.model import ClothState
     from pica_ti.nn.stepper import WEIGHTS_DIR, NeuralStepper
 
     model, frames = tiny_setup
@@ -429,7 +429,7 @@ def test_the_ablation_without_the_network_ignores_the_checkpoint(tiny_setup):
 def test_coarse_correction_lowers_the_network_step_energy(tiny_setup):
     """With the coarse step on, the neural step's energy (frictionless, the network's own
     objective) is lower than the network's alone from the same state."""
-    from pica_ti.cloth import ClothState
+    from pica_ti.cloth.model import ClothState
     from pica_ti.nn.stepper import NeuralStepper
 
     model, frames = tiny_setup
@@ -458,7 +458,7 @@ def test_strain_limiting_shortens_over_long_edges_and_keeps_pins():
     """One over-long edge is brought exactly to the limit (split between free ends, all on the
     free end when the other is pinned); on a heavily stretched hanging sheet more passes get
     closer to the limit, and pinned vertices never move."""
-    from pica_ti import mesh_ops
+    from pica_ti.mesh import ops as mesh_ops
     from pica_ti.nn.stepper import limit_strain
 
     x = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])

@@ -17,9 +17,9 @@ import warnings
 import numpy as np
 import pytest
 
-from pica_ti.compare import LIMITS, make_method, one_step_errors, setup_scene
-from pica_ti.scene import SCENE_DIR, load_scene
-from pica_ti.simulate import run_scene
+from pica_ti.bench.compare import LIMITS, make_method, one_step_errors, setup_scene
+from pica_ti.sim.scene import SCENE_DIR, load_scene
+from pica_ti.sim.rollout import run_scene
 
 # measured with the default checkpoint (gnn_small_jitter.pt; the network alone, method
 # "neural") on 4 states each (README, "Neural stepper"): run 7.3 / 54 mm and gap 0.21, jump

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from pica_ti.compare import LIMITS
-from pica_ti.scene import SCENE_DIR, load_scene
-from pica_ti.simulate import run_scene
+from pica_ti.bench.compare import LIMITS
+from pica_ti.sim.scene import SCENE_DIR, load_scene
+from pica_ti.sim.rollout import run_scene
 
 HARD = sorted((SCENE_DIR / "hard").glob("*.yaml"))
 FRAMES = 30  # one second at 30 fps (the 15 fps case: two seconds)
@@ -40,7 +40,7 @@ def test_hard_scenes_cover_the_issue_list():
     names = {p.stem for p in HARD}
     assert {"dt_15", "stiff_10x", "soft_10x", "spin_3rps", "jump_3g", "arms_through_skirt", "inside_5mm",
             "needles", "light_fabric", "heavy_fabric"} <= names
-    from pica_ti import mesh_ops
+    from pica_ti.mesh import ops as mesh_ops
     import trimesh
     import numpy as np
 

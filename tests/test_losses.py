@@ -9,7 +9,7 @@ import torch
 
 from pica_ti.kernels.collision import collision_penalty
 
-from pica_ti.losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity,
+from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity,
                             psnr, ssim, ssim_map, uniform_laplacian)
 
 
@@ -191,7 +191,7 @@ def test_ssim_against_brute_force_and_analytic_cases():
 
 def test_optional_perceptual_term_loads_a_local_torchscript_file(tmp_path):
     from pica_ti.errors import PicaError
-    from pica_ti.losses import load_perceptual, perceptual
+    from pica_ti.avatar.losses import load_perceptual, perceptual
 
     class SquaredError(torch.nn.Module):   # stands in for an exported LPIPS network
         def forward(self, a, b):

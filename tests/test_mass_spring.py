@@ -10,10 +10,10 @@ import torch
 from scipy.optimize import minimize
 
 from pica_ti import runtime
-from pica_ti.cloth import BodyFrame, ClothModel, ClothState, make_stepper
-from pica_ti.energy import GRAVITY, ContactSet, StepInputs, energy_terms_torch, material_params
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs, energy_terms_torch, material_params
 from pica_ti.errors import PicaError
-from pica_ti.garment import Material
+from pica_ti.cloth.garment import Material
 
 F64 = runtime.ensure().precision == "f64"
 NOBODY = BodyFrame(np.zeros((3, 3)), np.zeros((0, 3), np.int64), torch.eye(4, dtype=torch.float64)[None])
@@ -197,7 +197,7 @@ def test_bad_solver_settings_are_clear():
 def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     """A body part outside the precomputed proxy still collides once the cloth comes near it:
     its faces join the proxy and the contact is the exact nearest point on it."""
-    from pica_ti.kernels.mass_spring import ContactSettings, _BodyContacts
+    from pica_ti.cloth.classical import ContactSettings, _BodyContacts
 
     body = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0, 0.1, 0],      # face 0, in the proxy
                      [0.9, -0.1, 0], [1.1, -0.1, 0], [1.0, 0.1, 0]])    # face 1, outside it

@@ -1,4 +1,4 @@
-"""Tests of pica_ti.motion (procedural motions, .npz I/O, resampling). No Anny needed."""
+"""Tests of pica_ti.body.motion (procedural motions, .npz I/O, resampling). No Anny needed."""
 
 import math
 import os
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from pica_ti.errors import MotionError
-from pica_ti.motion import (
+from pica_ti.body.motion import (
     ANNY_BONE_NAMES, GRAVITY, MOTION_NAMES, ROTATION_LIMIT, Motion, make_motion,
     matrix_to_rotvec, motion_params, rotvec_to_matrix,
 )

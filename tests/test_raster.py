@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pica_ti.cameras import Camera, look_at
-from pica_ti.raster import ShadedMesh, project, rasterize, shade_meshes
+from pica_ti.avatar.raster import ShadedMesh, project, rasterize, shade_meshes
 
 
 def camera(W=24, H=20, f=30.0):

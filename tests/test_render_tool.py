@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from pica_ti.export import write_xdmf_sequence
-from pica_ti.gaussians import PLY_FIELDS, read_3dgs_ply
+from pica_ti.io import write_xdmf_sequence
+from pica_ti.splat.gaussians import PLY_FIELDS, read_3dgs_ply
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from pica_ti.errors import MeshError, MotionError, SceneError
-from pica_ti.scene import SCENE_DIR, load_scene
+from pica_ti.sim.scene import SCENE_DIR, load_scene
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = sorted(SCENE_DIR.glob("*.yaml")) + sorted((SCENE_DIR / "hard").glob("*.yaml"))
@@ -102,7 +102,7 @@ def test_missing_files_are_named(tmp_path):
 
 
 def test_motion_file_with_wrong_bone_count(tmp_path):
-    from pica_ti.motion import make_motion
+    from pica_ti.body.motion import make_motion
 
     m = make_motion("walk", frames=5)
     short = type(m)(m.bone_names[:-1], m.rotvec[:, :-1], m.root_translation, m.fps)

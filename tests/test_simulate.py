@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from pica_ti.export import read_xdmf_sequence
-from pica_ti import mesh_ops
+from pica_ti.io import read_xdmf_sequence
+from pica_ti.mesh import ops as mesh_ops
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("frames", "stepper", "ms_per_frame", "any_nan", "max_speed", "penetration_fraction_max", "stretch_max")
@@ -99,10 +99,10 @@ def test_cli_rejects_bad_arguments(tmp_path):
 
 def test_checkpoint_resume_gives_the_same_result(tmp_path):
     """An interrupted run resumes from its checkpoint and ends where an uninterrupted run ends."""
-    from pica_ti.scene import load_scene
-    from pica_ti import simulate
+    from pica_ti.sim.scene import load_scene
+    from pica_ti.sim import rollout as simulate
 
-    scene = load_scene(ROOT / "scenes" / "default.yaml")
+    scene = load_scene("default")
     full = simulate.run_scene(scene, "classical", 7, progress=False)
     ckpt = tmp_path / "ckpt.pkl"
     calls = {"n": 0}

@@ -27,8 +27,8 @@ from pica_ti import runtime
 from pica_ti.cameras import Camera, look_at
 from pica_ti.errors import PicaError
 from pica_ti.kernels import splat as K
-from pica_ti.render import render
-from pica_ti.splat_reference import project_reference, quat_to_rotmat_reference, render_reference
+from pica_ti.splat.render import render
+from pica_ti.splat.reference import project_reference, quat_to_rotmat_reference, render_reference
 
 DT = torch.float64
 FIELDS = ("colour", "alpha", "label", "depth")
@@ -165,7 +165,7 @@ def test_forward_matches_reference(name):
 
 def pair_stats(case) -> dict:
     """Pixels where the 1e-4 transmittance rule cut the list, pairs clamped at 0.99 (reference maths)."""
-    from pica_ti.render import pack_cameras
+    from pica_ti.splat.render import pack_cameras
 
     cb = pack_cameras(case["cameras"])
     W, H = cb.width, cb.height
@@ -211,7 +211,7 @@ def threshold_margins(case) -> dict:
     """How far every (pixel, Gaussian) pair of ``case`` is from each discontinuity."""
     cams = case["cameras"]
     R = quat_to_rotmat_reference(case["quats"])
-    from pica_ti.render import pack_cameras
+    from pica_ti.splat.render import pack_cameras
 
     cb = pack_cameras(cams)
     W, H = cb.width, cb.height
@@ -313,7 +313,7 @@ def _edge_case(name):
         right = cam.R[0]
         # rotation whose first column (the flat axis) is `right` (perpendicular to the view ray)
         Rm = np.stack([right, fwd, np.cross(right, fwd)], 1)
-        from pica_ti.gaussians import rotmat_to_quat
+        from pica_ti.splat.gaussians import rotmat_to_quat
 
         q = rotmat_to_quat(Rm[None])[0].tolist()
         c = EDGE[name](case)

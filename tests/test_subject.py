@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pica_ti.raster import rasterize
-from pica_ti.subject import SubjectError, load_subject
+from pica_ti.avatar.raster import rasterize
+from pica_ti.avatar.subject import SubjectError, load_subject
 
 VIEWS, FRAMES, SIZE = 3, 3, (48, 40)
 
@@ -43,7 +43,7 @@ def test_made_subject_loads_with_the_right_shapes(made):
 def test_masks_agree_with_the_ground_truth_meshes(made):
     """A pixel whose centre a true mesh covers (checked with one sample per pixel) is in the mask,
     and clothing pixels are labelled."""
-    from pica_ti.export import read_xdmf_sequence
+    from pica_ti.io import read_xdmf_sequence
 
     s = load_subject(made)
     _, X, _, part = read_xdmf_sequence(made / "gt" / "meshes.xdmf")
@@ -118,8 +118,8 @@ def test_bad_metadata(copy):
 
 def test_make_subject_refuses_to_overwrite(made):
     from pica_ti.errors import PicaError
-    from pica_ti.scene import load_scene
-    from pica_ti.synth import make_subject
+    from pica_ti.sim.scene import load_scene
+    from pica_ti.avatar.synth import make_subject
 
     with pytest.raises(PicaError, match="exists and is not empty; pass --resume"):
         make_subject(load_scene("default"), made, VIEWS, 1, SIZE, FRAMES, progress=False)
@@ -130,9 +130,9 @@ def test_make_subject_refuses_to_overwrite(made):
 def test_make_subject_resume_renders_only_what_is_missing(copy, monkeypatch):
     """An interrupted run (subject.json not yet written, a frame missing) resumes without
     simulating again and re-renders the missing frame to the same bytes."""
-    import pica_ti.simulate
-    from pica_ti.scene import load_scene
-    from pica_ti.synth import make_subject
+    import pica_ti.sim.rollout
+    from pica_ti.sim.scene import load_scene
+    from pica_ti.avatar.synth import make_subject
 
     want = (copy / "images" / "cam01" / "0002.png").read_bytes()
     (copy / "subject.json").unlink()
@@ -142,7 +142,7 @@ def test_make_subject_resume_renders_only_what_is_missing(copy, monkeypatch):
     def no_sim(*a, **k):
         raise AssertionError("the simulation ran again")
 
-    monkeypatch.setattr(pica_ti.simulate, "run_scene", no_sim)
+    monkeypatch.setattr(pica_ti.sim.rollout, "run_scene", no_sim)
     make_subject(load_scene("default"), copy, VIEWS, 1, SIZE, FRAMES, supersample=2, progress=False, resume=True)
     assert (copy / "images" / "cam01" / "0002.png").read_bytes() == want
     assert load_subject(copy).frames == FRAMES

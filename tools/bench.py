@@ -37,18 +37,18 @@ def main(argv=None) -> int:
                                        "(e.g. 'implicit n1,neural'); the reference always runs")
     args = ap.parse_args(argv)
 
-    from pica_ti.export import atomic_write_json
+    from pica_ti.io import atomic_write_json
 
     result = {}
     if args.only == "newton":
-        from pica_ti.bench_newton import newton_import_error
+        from pica_ti.bench.newton import newton_import_error
 
         why = newton_import_error()
         if why is not None:
             print(f"the Newton benchmark needs the 'newton' package (the 'bench' extra: pip install -e .[bench]); "
                   f"importing it failed: {why}", file=sys.stderr)
             return 3
-        from pica_ti.bench_newton import run_newton_benchmark
+        from pica_ti.bench.newton import run_newton_benchmark
 
         sizes = args.sizes.split(",") if args.sizes else None
         result["newton"] = run_newton_benchmark(quick=args.quick, sizes=sizes)
@@ -61,7 +61,7 @@ def main(argv=None) -> int:
         print(f"-> {args.out}")
         return 0
     if args.only in (None, "cloth"):
-        from pica_ti.bench_cloth import run_cloth_benchmark
+        from pica_ti.bench.cloth import run_cloth_benchmark
 
         sizes = args.sizes.split(",") if args.sizes else None
         settings = args.settings.split(",") if args.settings else None
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
                                               "rollout_err_max_mm", "penetration_fraction_max", "stretch_max"]))
     if args.only in (None, "splat"):
         try:
-            from pica_ti.bench_splat import run_splat_benchmark
+            from pica_ti.bench.splat import run_splat_benchmark
         except ImportError as e:
             print(f"splat benchmark not available: {e}", file=sys.stderr)
         else:

@@ -20,10 +20,10 @@ from pica_ti.errors import PicaError  # noqa: E402
 
 
 def main(argv=None) -> int:
-    from pica_ti.compare import (DEFAULT_METHODS, METHODS, add_front_analysis, compare_scene, plot_speed_vs_error,
+    from pica_ti.bench.compare import (DEFAULT_METHODS, METHODS, add_front_analysis, compare_scene, plot_speed_vs_error,
                                  report_markdown)
-    from pica_ti.export import atomic_write_json
-    from pica_ti.scene import load_scene
+    from pica_ti.io import atomic_write_json
+    from pica_ti.sim.scene import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scene", action="append", required=True, help="scene file (repeatable)")

@@ -44,8 +44,8 @@ def main(argv=None) -> int:
     import torch
 
     from pica_ti.errors import PicaError
-    from pica_ti.fit import FitConfig, evaluate, fit, write_outputs
-    from pica_ti.subject import load_subject
+    from pica_ti.avatar.fit import FitConfig, evaluate, fit, write_outputs
+    from pica_ti.avatar.subject import load_subject
 
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)

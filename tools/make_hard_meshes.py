@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """Regenerate the garment meshes of the hard-case scenes (deterministic).
 
-    python tools/make_hard_meshes.py [--out scenes/hard/meshes]
+    python tools/make_hard_meshes.py [--out pica_ti/scenes/hard/meshes]
 
 needle_skirt.obj: the default skirt with 40 edges split 1% from one end, which leaves
 needle triangles of aspect ratio (longest edge over shortest altitude) above 50.
@@ -19,9 +19,9 @@ import numpy as np
 
 def needle_skirt(seed: int = 0, splits: int = 40, t: float = 0.01):
     """(vertices, faces) of the default skirt with ``splits`` edges split at fraction t."""
-    from pica_ti import mesh_ops
-    from pica_ti.body import load_anny
-    from pica_ti.garment import make_template
+    from pica_ti.mesh import ops as mesh_ops
+    from pica_ti.body.rig import load_anny
+    from pica_ti.cloth.garment import make_template
 
     body = load_anny({}, "notoes_collapse10pc")
     g = make_template("skirt", body)
@@ -63,11 +63,11 @@ def needle_skirt(seed: int = 0, splits: int = 40, t: float = 0.01):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default=str(Path(__file__).resolve().parent.parent / "scenes" / "hard" / "meshes"))
+    ap.add_argument("--out", default=str(Path(__file__).resolve().parent.parent / "pica_ti" / "scenes" / "hard" / "meshes"))
     args = ap.parse_args(argv)
     import trimesh
 
-    from pica_ti import mesh_ops
+    from pica_ti.mesh import ops as mesh_ops
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

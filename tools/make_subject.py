@@ -46,8 +46,8 @@ def main(argv=None) -> int:
     import torch
 
     from pica_ti.errors import PicaError
-    from pica_ti.scene import load_scene
-    from pica_ti.synth import make_subject
+    from pica_ti.sim.scene import load_scene
+    from pica_ti.avatar.synth import make_subject
 
     torch.set_num_threads(max(1, args.threads))
     try:

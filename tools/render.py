@@ -142,10 +142,10 @@ def main(argv=None) -> int:
         for f in (xdmf, xdmf.with_suffix(".h5"), parts_json):
             if not f.is_file():
                 raise PicaError(f"{sim}: {f.name} is missing (expected the output of tools/simulate.py --out {sim})")
-        from pica_ti.scene import load_scene
+        from pica_ti.sim.scene import load_scene
 
         scene = load_scene(args.scene)
-        from pica_ti.export import read_xdmf_sequence
+        from pica_ti.io import read_xdmf_sequence
 
         try:
             times, X, faces, part = read_xdmf_sequence(xdmf)
@@ -177,10 +177,10 @@ def render_all(X, faces, part, names, cams, frames, ply_frame, out: Path, fps, p
     from tqdm import tqdm
 
     from pica_ti import runtime
-    from pica_ti.export import atomic_write_json
-    from pica_ti.gaussians import MeshGaussians, gaussians_per_face, mesh_gaussians, write_3dgs_ply
-    from pica_ti.mesh_ops import face_normals
-    from pica_ti.render import render
+    from pica_ti.io import atomic_write_json
+    from pica_ti.splat.gaussians import MeshGaussians, gaussians_per_face, mesh_gaussians, write_3dgs_ply
+    from pica_ti.mesh.ops import face_normals
+    from pica_ti.splat.render import render
 
     cfg = runtime.ensure()
     dt = cfg.torch_dtype

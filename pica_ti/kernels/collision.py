@@ -32,8 +32,8 @@ import numpy as np
 import taichi as ti
 import torch
 
-from .. import runtime
-from ..errors import MeshError, PicaError
+from pica_ti import runtime
+from pica_ti.errors import MeshError, PicaError
 
 __all__ = ["BodyCollider", "collision_energy", "CollisionPenalty", "collision_penalty"]
 

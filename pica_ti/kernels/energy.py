@@ -1,4 +1,4 @@
-"""Taichi kernels of the one cloth energy (see :mod:`pica_ti.energy` for its terms).
+"""Taichi kernels of the one cloth energy (see :mod:`pica_ti.cloth.energy` for its terms).
 
 :class:`ClothKernels` holds one garment's topology and the current step's inputs in Taichi
 ndarrays and evaluates, in parallel over elements then vertices:
@@ -20,9 +20,9 @@ import numpy as np
 import taichi as ti
 import torch
 
-from .. import runtime
-from ..energy import GRAVITY, StepInputs, material_params
-from ..errors import PicaError
+from pica_ti import runtime
+from pica_ti.cloth.energy import GRAVITY, StepInputs, material_params
+from pica_ti.errors import PicaError
 
 CG_BLOCK = 8  # PCG iterations per kernel launch: launch overhead dominates small meshes
 # indices into the parameter array

@@ -9,8 +9,8 @@ three levels) the numpy version took 11-16 ms a step, most of it gathers and tem
 import numpy as np
 import taichi as ti
 
-from .. import runtime
-from ..errors import PicaError
+from pica_ti import runtime
+from pica_ti.errors import PicaError
 
 VEC3 = ti.types.vector(3, ti.f64)
 

@@ -7,7 +7,7 @@ Pipeline (see /work/shared/research/splatting.md):
    beyond each edge, conic, opacity ``sigmoid(logit)``, near-plane culling, the tile
    rectangle of the 3-sigma (opacity-limited) ellipse's bounding box, and per-tile counts
    (integer atomics).
-2. host side (:mod:`pica_ti.render`): depth order of the visible Gaussians per camera and
+2. host side (:mod:`pica_ti.splat.render`): depth order of the visible Gaussians per camera and
    prefix sums (numpy on the CPU, torch on CUDA).
 3. :func:`fill_tiles` (parallel over cameras, serial over Gaussians in depth order): one
    entry per (tile, Gaussian), in depth order inside each tile, plus a back-pointer from each
@@ -30,7 +30,7 @@ quaternions (normalised inside, with the normalisation's gradient).
 A pixel blends Gaussian i iff ``power = -0.5 d^T Q d`` lies in [-4.5, 0] (inside the 3-sigma
 ellipse) and ``alpha = min(0.99, o exp(power)) >= 1/255``; it stops before the Gaussian that
 would bring the transmittance under 1e-4. These tests do not depend on the tiling, so the
-dense reference (:mod:`pica_ti.splat_reference`) applies exactly the same masks.
+dense reference (:mod:`pica_ti.splat.reference`) applies exactly the same masks.
 
 All float arrays use the runtime precision (:func:`pica_ti.runtime.real`); integer arrays are
 int32. Kernels are compiled on first call, after :func:`pica_ti.runtime.ensure`.

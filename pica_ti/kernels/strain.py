@@ -19,8 +19,8 @@ rounding it to float32 would move every vertex by up to 1e-7 of its coordinate.
 import numpy as np
 import taichi as ti
 
-from .. import runtime
-from ..errors import PicaError
+from pica_ti import runtime
+from pica_ti.errors import PicaError
 
 VEC3 = ti.types.vector(3, ti.f64)
 V3 = ti.types.ndarray(dtype=VEC3, ndim=1)

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..energy import PARAMS
+from pica_ti.cloth.energy import PARAMS
 
 VEL_SCALE = 0.01  # m per frame
 BODY_RADIUS = 0.04  # m: body edges reach this far (the classical collider's query radius)
@@ -82,7 +82,7 @@ class StaticEdges:
     @staticmethod
     def of(graph, rest: np.ndarray) -> "StaticEdges":
         """The static edge data of ``graph`` at rest positions (N,3) m."""
-        from ..kernels.graph_features import EdgeFeatures
+        from pica_ti.kernels.graph_features import EdgeFeatures
 
         return StaticEdges([torch.as_tensor(s) for s in graph.senders],
                            [torch.as_tensor(r) for r in graph.receivers],

@@ -27,15 +27,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..cloth import BodyFrame, ClothModel, ClothState, Stepper
-from ..energy import StepInputs, material_params
-from ..errors import PicaError
-from ..kernels.strain import StrainLimiter
-from .. import mesh_ops
-from . import features as F
-from ..coarse import cluster_labels, coarse_correction, two_grid_cycle
-from .gnn import ClothGNN, aggregation_matrix
-from .graph import build_graph
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, Stepper
+from pica_ti.cloth.energy import StepInputs, material_params
+from pica_ti.errors import PicaError
+from pica_ti.kernels.strain import StrainLimiter
+from pica_ti.mesh import ops as mesh_ops
+from pica_ti.nn import features as F
+from pica_ti.cloth.twogrid import cluster_labels, coarse_correction, two_grid_cycle
+from pica_ti.nn.gnn import ClothGNN, aggregation_matrix
+from pica_ti.nn.graph import build_graph
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "gnn_small_jitter.pt"
@@ -60,8 +60,8 @@ class GarmentCache:
     (for the force feature and training loss) and the body collider of its proxy faces."""
 
     def __init__(self, model: ClothModel, body: BodyFrame, levels: int):
-        from ..kernels.energy import ClothKernels
-        from ..kernels.mass_spring import _BodyContacts
+        from pica_ti.kernels.energy import ClothKernels
+        from pica_ti.cloth.classical import _BodyContacts
 
         self.graph = build_graph(model.faces, model.num_vertices, max_levels=levels, name=f"garment '{model.name}'")
         self.static = F.StaticEdges.of(self.graph, model.rest)
@@ -179,7 +179,7 @@ class NeuralStepper(Stepper):
     iterations of the classical solver (one contact pass, CG capped at ``refine_cg``: the
     work of the classical ``n1 cg30`` setting), a hybrid compare.py reports beside both;
     coarse: clusters of the Galerkin correction applied to the network's answer (0: off;
-    see :mod:`pica_ti.coarse`), coarse_iters: its Newton steps when smooth = 0; smooth: 0 (one
+    see :mod:`pica_ti.cloth.twogrid`), coarse_iters: its Newton steps when smooth = 0; smooth: 0 (one
     frictionless coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`);
     sweeps: its smoothing sweeps, each followed by a coarse step (default 2); use_network:
     False replaces the network's answer by its base (the inertial guess plus one Jacobi step),
@@ -191,7 +191,7 @@ class NeuralStepper(Stepper):
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
                  refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1,
                  smooth: int = 3, sweeps: int = 2, use_network: bool = True):
-        from ..kernels.mass_spring import ContactSettings, ImplicitEulerStepper
+        from pica_ti.cloth.classical import ContactSettings, ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
         self.dt_train = float(meta.get("dt", 1.0 / 30.0))
@@ -243,7 +243,7 @@ class NeuralStepper(Stepper):
 
     def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
              dt: float) -> ClothState:
-        from ..kernels.mass_spring import _check_dt
+        from pica_ti.cloth.classical import _check_dt
 
         dt = _check_dt(self.name, dt)
         state.check(f"stepper '{self.name}': input state of '{model.name}'")
@@ -303,7 +303,7 @@ def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.nd
     smooth = 0: ``iterations`` coarse Galerkin steps over ``clusters`` clusters, frictionless,
     as the network is stepped (friction lagged from the raw network answer, which may sit
     inside the body, glued the jump's skirt in this form: held-out error 5.1 -> 6.7 mm).
-    smooth = k > 0: a two-grid cycle (:func:`pica_ti.coarse.two_grid_cycle`: coarse step,
+    smooth = k > 0: a two-grid cycle (:func:`pica_ti.cloth.twogrid.two_grid_cycle`: coarse step,
     then ``sweeps`` times k Jacobi steps and a coarse step) on the energy with friction, its
     normal force lagged from ``friction_from`` (N,3) (default: ``x``), as the classical
     solver's second pass lags it from its first. The stepper lags it from the network's

@@ -1,7 +1,7 @@
 """Self-supervised training of the neural stepper on the one cloth energy.
 
 No simulated targets are used as labels: the loss of a step is the incremental potential
-(:mod:`pica_ti.energy`, the same terms and material mapping the classical solver minimises)
+(:mod:`pica_ti.cloth.energy`, the same terms and material mapping the classical solver minimises)
 at the network's prediction, through :class:`~pica_ti.kernels.energy.IncrementalPotential`.
 
 Start states come from a *pool* of classical-solver rollouts over the procedural motions,
@@ -29,12 +29,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..cloth import BodyFrame, ClothModel
-from ..errors import PicaError
-from ..garment import Material
-from . import features as F
+from pica_ti.cloth.model import BodyFrame, ClothModel
+from pica_ti.errors import PicaError
+from pica_ti.cloth.garment import Material
+from pica_ti.nn import features as F
 
-REPO = Path(__file__).resolve().parents[2]
 
 
 @dataclass
@@ -116,9 +115,9 @@ class Sequence:
 
 
 def _default_scene(cfg: TrainConfig):
-    from ..scene import load_scene
+    from pica_ti.sim.scene import load_scene
 
-    sc = load_scene(REPO / "scenes" / "default.yaml")
+    sc = load_scene("default")
     sc.body = dict(sc.body, topology=cfg.body_topology)
     sc.fps = cfg.fps
     return sc
@@ -126,8 +125,8 @@ def _default_scene(cfg: TrainConfig):
 
 def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Sequence:
     """Simulate one pool sequence with the classical solver (the physics of the scene)."""
-    from ..scene import GarmentSpec
-    from ..simulate import body_motion, body_proxy_faces, run_scene
+    from pica_ti.sim.scene import GarmentSpec
+    from pica_ti.sim.rollout import body_motion, body_proxy_faces, run_scene
 
     sc = _default_scene(cfg)
     mat = Material(**spec["material"])
@@ -157,9 +156,9 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
 
 def sample_motion_params(rng: np.random.Generator, motion: str, jitter: float) -> dict:
     """Parameters of ``motion`` drawn in default * [1 - jitter, 1 + jitter], clipped to their
-    bounds (:func:`pica_ti.motion.motion_params`); the blend-in ramp and unset or zero
+    bounds (:func:`pica_ti.body.motion.motion_params`); the blend-in ramp and unset or zero
     defaults are kept."""
-    from ..motion import motion_params
+    from pica_ti.body.motion import motion_params
 
     out = {}
     for k, (default, lo, hi, _doc) in motion_params(motion).items():
@@ -217,8 +216,8 @@ class Trainer:
     """Owns the network, optimiser, pool and per-garment caches of one training run."""
 
     def __init__(self, cfg: TrainConfig, train_pool: list, val_pool: list):
-        from ..kernels.mass_spring import ContactSettings
-        from .gnn import ClothGNN
+        from pica_ti.cloth.classical import ContactSettings
+        from pica_ti.nn.gnn import ClothGNN
 
         self.cfg = cfg
         torch.manual_seed(cfg.seed)
@@ -228,7 +227,7 @@ class Trainer:
                             cfg.steps, cfg.levels)
         cfg.check()
         if cfg.init:
-            from .stepper import load_checkpoint
+            from pica_ti.nn.stepper import load_checkpoint
 
             init, _ = load_checkpoint(cfg.init)
             if init.config != self.net.config:
@@ -245,7 +244,7 @@ class Trainer:
         self.seconds = 0.0
 
     def cache(self, seq: Sequence):
-        from .stepper import GarmentCache
+        from pica_ti.nn.stepper import GarmentCache
 
         key = id(seq)
         if key not in self.caches:
@@ -267,7 +266,7 @@ class Trainer:
 
     def net_step(self, seq, cache, x, v, t, kappa_w: float | None = None):
         """One network step from frame t: (x_new tensor with grad, energy inputs, problem)."""
-        from .stepper import friction_inputs, step_problem
+        from pica_ti.nn.stepper import friction_inputs, step_problem
 
         prob = step_problem(seq.model, cache, x, v, seq.frames[t].vertices, seq.frames[t + 1].vertices,
                             seq.pins[t], seq.pins[t + 1], self.dt, self.contact)
@@ -290,7 +289,7 @@ class Trainer:
 
     def train_iteration(self) -> dict:
         """One curriculum sample: a rollout of r network steps, one Adam step per step."""
-        from ..kernels.energy import IncrementalPotential
+        from pica_ti.kernels.energy import IncrementalPotential
 
         it = self.it
         seq = self.train_pool[self.rng.integers(len(self.train_pool))]
@@ -342,7 +341,7 @@ class Trainer:
     @torch.no_grad()
     def mean_loss(self, pool: list, states: int = 6) -> float:
         """Mean one-step training loss (full collision weight) over fixed states of ``pool``."""
-        from ..kernels.energy import IncrementalPotential
+        from pica_ti.kernels.energy import IncrementalPotential
 
         out = []
         for seq in pool:
@@ -358,7 +357,7 @@ class Trainer:
     def corrected(self, seq, cache, prob, x: np.ndarray) -> np.ndarray:
         """The stepper's correction (:func:`pica_ti.nn.stepper.correct`, friction lagged from
         the network's base as the stepper does) applied to a network answer x (N,3) m."""
-        from .stepper import correct
+        from pica_ti.nn.stepper import correct
 
         return correct(seq.model, cache, prob.inputs, x, self.cfg.correct_clusters, 1, self.cfg.correct_smooth,
                        self.cfg.correct_sweeps, friction_from=prob.x_pred)

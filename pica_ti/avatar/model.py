@@ -14,12 +14,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from .body import BodyModel, linear_blend_skinning, load_anny
-from .errors import PicaError
-from .gaussians import K_MAX, MeshGaussians, gaussians_per_face, mesh_gaussians
-from .nn.colour import ColourMLP
-from .nn.deform import DeformMLP
-from .render import RenderOutput, render
+from pica_ti.body.rig import BodyModel, linear_blend_skinning, load_anny
+from pica_ti.errors import PicaError
+from pica_ti.splat.gaussians import K_MAX, MeshGaussians, gaussians_per_face, mesh_gaussians
+from pica_ti.avatar.colour import ColourMLP
+from pica_ti.avatar.deform import DeformMLP
+from pica_ti.splat.render import RenderOutput, render
 
 
 @dataclass
@@ -141,7 +141,7 @@ class Avatar(nn.Module):
                 "colours": col, "labels": self.labels}
 
     def render(self, t: int, camera, background=None, posed=None) -> RenderOutput:
-        """Splat frame t into one camera (pica_ti.cameras.Camera); see pica_ti.render."""
+        """Splat frame t into one camera (pica_ti.cameras.Camera); see pica_ti.splat.render."""
         g = self.gaussians(t, camera.center, posed)
         bg = None if background is None else torch.as_tensor(background, dtype=torch.float32)
         return render(g["means"], g["scales"], g["opacity_logits"], g["colours"], camera, rotmats=g["rotmats"],
@@ -156,12 +156,12 @@ class Avatar(nn.Module):
 
 def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, train_views=None,
                  topology: str | None = None) -> Avatar:
-    """An avatar for a loaded :class:`pica_ti.subject.Subject`: Anny with the subject's body
+    """An avatar for a loaded :class:`pica_ti.avatar.subject.Subject`: Anny with the subject's body
     description (``topology`` overrides its mesh resolution), the clothing layer from
     ``garment_mesh`` (OBJ/PLY in the rest pose) or the garment template named in
     subject.json, Gaussians per face from the frame-0 pose at the training cameras
     (``train_views`` indices; default the subject's split)."""
-    from .garment import load_garment_mesh, make_template
+    from pica_ti.cloth.garment import load_garment_mesh, make_template
 
     cfg = cfg or AvatarConfig()
     bd = subject.meta.get("body") or {}

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Camera
-from .errors import PicaError
+from pica_ti.cameras import Camera
+from pica_ti.errors import PicaError
 
 FORMAT = "pica_ti-subject"
 VERSION = 1

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..cloth import BodyFrame, ClothModel, ClothState, Stepper
-from ..energy import ContactSet, StepInputs
-from ..errors import PicaError
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, Stepper
+from pica_ti.cloth.energy import ContactSet, StepInputs
+from pica_ti.errors import PicaError
 import os
 
-from .energy import ClothKernels
+from pica_ti.kernels.energy import ClothKernels
 
 DEBUG = bool(os.environ.get("PICA_TI_DEBUG_NEWTON"))
 
@@ -77,7 +77,7 @@ class _BodyContacts:
         self.uncovered = np.flatnonzero(~covered)
         self.collider = None
         if len(faces):  # no body within reach: no collider is allocated at all
-            from .collision import BodyCollider
+            from pica_ti.kernels.collision import BodyCollider
 
             self.collider = BodyCollider(faces, self.num_body_vertices)
 
@@ -110,7 +110,7 @@ class _BodyContacts:
         track=False: nearest points on ``body_next`` itself (for a solution at the end of
         the step). grow (with track): first extend the proxy where the cloth nears
         uncovered body parts (see the class docstring)."""
-        from .. import mesh_ops
+        from pica_ti.mesh import ops as mesh_ops
 
         if track and grow:
             self._grow(x, body_now, s.radius)
@@ -168,7 +168,7 @@ class ImplicitEulerStepper(Stepper):
     residual); substeps: implicit steps per frame, or "auto" (see :meth:`auto_substeps`);
     linear_solver: "direct" (sparse Cholesky, robust for stiff cloth) or "pcg" (matrix-free).
     solver: "newton" (the above) or "twogrid": per contact pass, one two-grid cycle, a
-    Galerkin Newton step over ``clusters`` vertex clusters (:mod:`pica_ti.coarse`),
+    Galerkin Newton step over ``clusters`` vertex clusters (:mod:`pica_ti.cloth.twogrid`),
     block-Jacobi smoothing steps (1 in the first pass, ``smooth`` in the last) and a second
     Galerkin step: a fixed amount of work with another speed-error trade (the Newton
     settings are ignored).
@@ -299,7 +299,7 @@ class ImplicitEulerStepper(Stepper):
 
     def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
                  smooth: int) -> np.ndarray:
-        from ..coarse import cluster_labels, two_grid_cycle
+        from pica_ti.cloth.twogrid import cluster_labels, two_grid_cycle
 
         if id(model) not in self._labels:
             self._labels[id(model)] = cluster_labels(model.rest, model.faces, model.pinned, self.clusters)

@@ -1,7 +1,7 @@
 """Synthetic subjects with ground truth: simulate a scene, rasterize it from a ring of
-cameras into the subject folder format (:mod:`pica_ti.subject`), save the true meshes in gt/.
+cameras into the subject folder format (:mod:`pica_ti.avatar.subject`), save the true meshes in gt/.
 
-Images come from :mod:`pica_ti.raster` (triangles, solid texture, Lambertian light), never from
+Images come from :mod:`pica_ti.avatar.raster` (triangles, solid texture, Lambertian light), never from
 the Gaussian splatter that fitting uses. Frames are written one at a time, atomically, and
 subject.json last, so an interrupted run resumes where it stopped.
 """
@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from .cameras import Camera, ring_cameras
-from .errors import PicaError
-from .export import atomic_write_json, write_xdmf_sequence
-from .raster import ShadedMesh, shade_meshes
-from .subject import FORMAT, VERSION, camera_to_json, frame_name, write_png
+from pica_ti.cameras import Camera, ring_cameras
+from pica_ti.errors import PicaError
+from pica_ti.io import atomic_write_json, write_xdmf_sequence
+from pica_ti.avatar.raster import ShadedMesh, shade_meshes
+from pica_ti.avatar.subject import FORMAT, VERSION, camera_to_json, frame_name, write_png
 
 BACKGROUND = (0.0, 0.0, 0.0)
 
@@ -53,7 +53,7 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
     ``views`` cameras (``holdout`` of them held out) at ``size`` = (W, H) pixels. Returns the
     subject.json contents. With ``resume``, frames already on disk from the same settings are
     kept; otherwise an existing subject folder is an error."""
-    from .simulate import run_scene
+    from pica_ti.sim.rollout import run_scene
 
     out = Path(out)
     if views < 1 or frames < 1:
@@ -127,7 +127,7 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
             "holdout": [names[i] for i in hold], "background": list(BACKGROUND),
             "body": {"model": "anny", "topology": scene.body["topology"], "phenotype": scene.body["phenotype"]},
             "garment": {"name": g0.name, "template": g0.template, "params": g0.params},
-            "source": {"scene": str(scene.file), "renderer": "pica_ti.raster", "supersample": supersample,
+            "source": {"scene": str(scene.file), "renderer": "pica_ti.avatar.raster", "supersample": supersample,
                        "simulation": sim}}
     atomic_write_json(out / "subject.json", meta)
     return meta

@@ -10,10 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .body import linear_blend_skinning
-from .errors import PicaError
-from .garment import Garment, Material
-from . import mesh_ops
+from pica_ti.body.rig import linear_blend_skinning
+from pica_ti.errors import PicaError
+from pica_ti.cloth.garment import Garment, Material
+from pica_ti.mesh import ops as mesh_ops
 
 
 def hinges_of(faces: np.ndarray) -> np.ndarray:
@@ -192,8 +192,8 @@ class SkinnedStepper(Stepper):
 #: programs that only skin)
 STEPPERS = {
     "skinned": SkinnedStepper,
-    "classical": "pica_ti.kernels.mass_spring:ImplicitEulerStepper",
-    "explicit": "pica_ti.kernels.mass_spring:SymplecticEulerStepper",
+    "classical": "pica_ti.cloth.classical:ImplicitEulerStepper",
+    "explicit": "pica_ti.cloth.classical:SymplecticEulerStepper",
     "neural": "pica_ti.nn.stepper:NeuralStepper",
 }
 

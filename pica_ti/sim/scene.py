@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import yaml
 
-from .errors import PicaError, SceneError
+from pica_ti.errors import PicaError, SceneError
 
 _MISSING = object()
 SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
@@ -132,7 +132,7 @@ class Scene:
     # ------------------------------------------------------------------ builders
     def build_body(self):
         """The BodyModel the scene declares (cached per process)."""
-        from .body import load_anny, load_body_file
+        from pica_ti.body.rig import load_anny, load_body_file
 
         if self._body_model is None:
             if self.body["mesh"] is not None:
@@ -144,7 +144,7 @@ class Scene:
 
     def build_garments(self) -> list:
         """The garments the scene declares (an empty list allocates no cloth at all)."""
-        from .garment import load_garment_mesh, make_template
+        from pica_ti.cloth.garment import load_garment_mesh, make_template
 
         body = self.build_body()
         out = []
@@ -158,7 +158,7 @@ class Scene:
 
     def build_motion(self, frames: int | None = None):
         """The scene's Motion at the scene's fps, ``frames`` frames (default: the scene's)."""
-        from .motion import Motion, make_motion
+        from pica_ti.body.motion import Motion, make_motion
 
         body = self.build_body()
         n = frames or self.frames
@@ -176,7 +176,7 @@ class Scene:
 
     def build_cameras(self) -> list:
         """The cameras the scene declares (an empty list if none)."""
-        from .cameras import Camera, ring_cameras
+        from pica_ti.cameras import Camera, ring_cameras
 
         c = self.cameras
         if not c:
@@ -206,7 +206,7 @@ def _parse_cameras(r: _Reader, file: str) -> dict:
     views = c.raw("views")
     if not isinstance(views, list) or not views:
         raise c.err("views", "expected a non-empty list of cameras")
-    from .cameras import Camera
+    from pica_ti.cameras import Camera
 
     out = []
     for i, v in enumerate(views):
@@ -230,10 +230,10 @@ def _parse_cameras(r: _Reader, file: str) -> dict:
 
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file; a bare name (``default``) means ``scenes/NAME.yaml``."""
-    from .body import ANNY_TOPOLOGIES
-    from .cloth import STEPPERS
-    from .garment import TEMPLATES, Material
-    from .motion import MOTION_NAMES
+    from pica_ti.body.rig import ANNY_TOPOLOGIES
+    from pica_ti.cloth.model import STEPPERS
+    from pica_ti.cloth.garment import TEMPLATES, Material
+    from pica_ti.body.motion import MOTION_NAMES
 
     p = Path(path)
     if not p.suffix and not p.exists():
@@ -259,7 +259,7 @@ def load_scene(path: str | Path) -> Scene:
             "phenotype": {}}
     if not b.has("mesh"):
         b.string("model", "anny", ("anny",))
-        from .body import _validate_phenotype
+        from pica_ti.body.rig import _validate_phenotype
 
         body["phenotype"] = _validate_phenotype(b.mapping("phenotype"), f"{file}: body.phenotype")
 
@@ -287,7 +287,7 @@ def load_scene(path: str | Path) -> Scene:
             for k in ("pins", "edge_length"):
                 if g.has(k):
                     raise g.err(k, "applies to 'mesh' garments only (templates take params.edge_length)")
-            from .garment import template_params
+            from pica_ti.cloth.garment import template_params
 
             params = g.mapping("params")
             template_params(template, params, f"{file}: {w}")
@@ -329,7 +329,7 @@ def load_scene(path: str | Path) -> Scene:
     scene = Scene(file, name, body, garments, motion, fps, frames, stepper, sub, cams, output)
     if motion["name"] is not None:
         # validate the motion parameters now (cheap: a 2-frame motion), not after simulating
-        from .motion import ANNY_BONE_NAMES, make_motion
+        from pica_ti.body.motion import ANNY_BONE_NAMES, make_motion
 
         try:
             make_motion(motion["name"], frames=2, fps=fps, speed=motion["speed"], bone_names=ANNY_BONE_NAMES,

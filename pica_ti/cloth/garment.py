@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .body import BodyModel, load_anny
-from .errors import MeshError, SceneError
-from .geometry import TriangleMeshQuery
-from . import mesh_ops
+from pica_ti.body.rig import BodyModel, load_anny
+from pica_ti.errors import MeshError, SceneError
+from pica_ti.mesh.query import TriangleMeshQuery
+from pica_ti.mesh import ops as mesh_ops
 
 MIN_CLEARANCE = 0.004  # m: rest-pose gap kept between cloth and body skin
 

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .cameras import Camera
-from .errors import PicaError
+from pica_ti.cameras import Camera
+from pica_ti.errors import PicaError
 
 LIGHT = np.array([0.35, 0.8, 0.5]) / np.linalg.norm([0.35, 0.8, 0.5])
 AMBIENT = 0.45

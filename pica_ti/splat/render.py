@@ -15,9 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from . import runtime
-from .cameras import Camera
-from .errors import PicaError
+from pica_ti import runtime
+from pica_ti.cameras import Camera
+from pica_ti.errors import PicaError
 
 DEFAULT_NEAR = 0.01  # metres; Gaussians with camera z <= near are culled
 
@@ -140,7 +140,7 @@ def check_inputs(means, scales, opacity_logits, colours, cameras, quats=None, ro
 
 # ----------------------------------------------------------------------------- autograd
 def _k():
-    from .kernels import splat as K
+    from pica_ti.kernels import splat as K
 
     return K
 

@@ -4,7 +4,7 @@
 with mesh-aligned Gaussians (Eq. 4-6) from its front camera, for 10k, 50k and 200k Gaussians
 (K per face spread evenly; the mesh is subdivided once for 200k) at 256x256 and 512x512,
 and reports forward and forward+backward times, (pixel, Gaussian) pairs blended per second,
-and the speed-up over :func:`pica_ti.splat_reference.render_reference` (``tile_cull=True``,
+and the speed-up over :func:`pica_ti.splat.reference.render_reference` (``tile_cull=True``,
 the fastest form of the reference; same result) on the same input in the same run.
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ TARGET_SPEEDUP = 20.0
 def _scene_mesh():
     """Rest-pose vertices (V,3), faces (F,3), face part (F,) (0 body, 1.. garments) of the
     default scene, and its first camera."""
-    from .scene import load_scene
+    from pica_ti.sim.scene import load_scene
 
     scene = load_scene("default")
     body = scene.build_body()
@@ -50,7 +50,7 @@ def _subdivide(v, f, part):
 
 def _k_per_face(n_faces: int, n: int, seed: int = 0) -> np.ndarray:
     """K per face summing to n, as even as possible (the extra ones on random faces), <= 13."""
-    from .gaussians import K_MAX
+    from pica_ti.splat.gaussians import K_MAX
 
     base, extra = divmod(n, n_faces)
     if base > K_MAX or (base == K_MAX and extra):
@@ -63,7 +63,7 @@ def _k_per_face(n_faces: int, n: int, seed: int = 0) -> np.ndarray:
 
 
 def _resized(cam, size):
-    from .cameras import Camera
+    from pica_ti.cameras import Camera
 
     K = cam.K.copy()
     K[0] *= size / cam.width
@@ -106,10 +106,10 @@ def run_splat_benchmark(quick: bool) -> dict:
     the figure to compare (the machine may be shared), "median" shows the spread, and
     "cpu_ms_of_min" the process CPU time (all threads) of the fastest call. The load average
     at the start and end is recorded, since other work on the machine slows every number."""
-    from . import runtime
-    from .gaussians import MeshGaussians, mesh_gaussians
-    from .render import render
-    from .splat_reference import render_reference
+    from pica_ti import runtime
+    from pica_ti.splat.gaussians import MeshGaussians, mesh_gaussians
+    from pica_ti.splat.render import render
+    from pica_ti.splat.reference import render_reference
 
     cfg = runtime.ensure()
     load0 = _load()
@@ -191,7 +191,7 @@ def run_splat_benchmark(quick: bool) -> dict:
                     "load_average_start": load0, "load_average_end": _load()},
         "precision": cfg.precision,
         "quick": quick,
-        "reference": "pica_ti.splat_reference.render_reference(tile_cull=True), torch autograd backward",
+        "reference": "pica_ti.splat.reference.render_reference(tile_cull=True), torch autograd backward",
         "scene": "default scene body + skirt, rest pose, front camera (3 m, 45 deg)",
         "cases": cases,
         "target": {

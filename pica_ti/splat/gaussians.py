@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import PicaError
+from pica_ti.errors import PicaError
 
 K_MAX = 13                  # Gaussians per face in the paper
 DEFAULT_EPS = 1e-5          # m, normal-direction scale
@@ -66,7 +66,7 @@ def gaussians_per_face(vertices: np.ndarray, faces: np.ndarray, cameras, px_per_
 
     vertices (V,3) m; faces (F,3) int; cameras: Camera or list (pica_ti.cameras). Faces
     behind a camera count as zero area there (no occlusion test)."""
-    from .render import pack_cameras
+    from pica_ti.splat.render import pack_cameras
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import TriangleMeshQuery
+from pica_ti.mesh.query import TriangleMeshQuery
 
 
 def frame_metrics(x_prev: np.ndarray, x: np.ndarray, dt: float, edges: np.ndarray, rest_lengths: np.ndarray,

@@ -13,7 +13,7 @@
 * friction  sum_v mu lambda_v f0(|T_v (dx_v - w_v)|)            (lagged normal force lambda_v, body point
             motion w_v, tangent projector T_v = I - n n^T, f0 the C1 Huber of IPC with width eps_u)
 
-Unit coefficients and the material mapping live in :class:`pica_ti.cloth.ClothModel`; the
+Unit coefficients and the material mapping live in :class:`pica_ti.cloth.model.ClothModel`; the
 four physical parameters (density, stretch, shear, bending) multiply them, so the energy is
 linear in each. This module holds the step inputs and a dense torch implementation (the
 reference the Taichi kernels in :mod:`pica_ti.kernels.energy` are held to).

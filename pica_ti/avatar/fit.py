@@ -18,13 +18,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .avatar import Avatar, AvatarConfig, build_avatar
-from .errors import PicaError
-from .export import atomic_write_json, write_xdmf_sequence
-from .kernels.collision import collision_penalty
-from .losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity, psnr,
+from pica_ti.avatar.model import Avatar, AvatarConfig, build_avatar
+from pica_ti.errors import PicaError
+from pica_ti.io import atomic_write_json, write_xdmf_sequence
+from pica_ti.kernels.collision import collision_penalty
+from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity, psnr,
                      ssim)
-from .subject import Subject, write_png
+from pica_ti.avatar.subject import Subject, write_png
 
 
 @dataclass
@@ -79,7 +79,7 @@ def _groups(av: Avatar, c: FitConfig) -> list[dict]:
 def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpips_net=None) -> dict:
     """All loss terms (weighted, scalar tensors) for frame t seen from view index v, plus
     'total'. Keys: mse, ssim, mask, seg, opac, lap, normal, collision, dist, pose, and lpips
-    when ``lpips_net`` (a :func:`pica_ti.losses.load_perceptual` module) is given."""
+    when ``lpips_net`` (a :func:`pica_ti.avatar.losses.load_perceptual` module) is given."""
     geo = av.geometry(t)
     cam = subject.cameras[v]
     out = av.render(t, cam, background=subject.meta.get("background"), posed=(geo["body"], geo["cloth"]))

@@ -9,11 +9,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
-from .errors import PicaError
-from .export import atomic_write_json, write_frame_meshes, write_xdmf_sequence
-from .metrics import frame_metrics, summarise, worst
-from .scene import Scene
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.errors import PicaError
+from pica_ti.io import atomic_write_json, write_frame_meshes, write_xdmf_sequence
+from pica_ti.sim.metrics import frame_metrics, summarise, worst
+from pica_ti.sim.scene import Scene
 
 
 @dataclass
@@ -82,8 +82,8 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
         if name != "skinned":
             # cloth that starts inside the body or within eps of it is pushed out first (a
             # motion file need not start at the rest pose the garment was fitted to)
-            from .garment import MIN_CLEARANCE, push_out_of_body
-            from .geometry import TriangleMeshQuery
+            from pica_ti.cloth.garment import MIN_CLEARANCE, push_out_of_body
+            from pica_ti.mesh.query import TriangleMeshQuery
 
             q0 = q0 or TriangleMeshQuery(body_x[0], faces)
             moved = push_out_of_body(x0, q0, MIN_CLEARANCE)
@@ -179,7 +179,7 @@ def _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_
 def body_motion(body, motion, n: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """The first ``n`` frames of ``motion`` on ``body``: skinning transforms G (n,J,4,4),
     body vertices (n,V,3) m and faces (F,3), in float64."""
-    from .body import linear_blend_skinning
+    from pica_ti.body.rig import linear_blend_skinning
 
     rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:n])).double()
     tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:n])).double()

@@ -118,7 +118,7 @@ def laplacian_loss(vertices: torch.Tensor, faces, reference: torch.Tensor | None
     L = uniform_laplacian(vertices, faces)
     if reference is not None:
         return ((L - uniform_laplacian(reference.to(vertices.dtype), faces)) ** 2).sum(1).mean()
-    from .body import vertex_normals
+    from pica_ti.body.rig import vertex_normals
 
     n = vertex_normals(vertices, torch.as_tensor(faces))
     return ((L * n).sum(1) ** 2).mean()
@@ -169,7 +169,7 @@ def load_perceptual(path) -> torch.nn.Module:
     file is a PicaError naming it."""
     from pathlib import Path
 
-    from .errors import PicaError
+    from pica_ti.errors import PicaError
 
     p = Path(path)
     if not p.is_file():

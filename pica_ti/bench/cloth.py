@@ -12,12 +12,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .body import linear_blend_skinning, load_anny
-from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
-from .garment import make_template
-from .metrics import frame_metrics
-from .motion import make_motion
-from .simulate import body_proxy_faces
+from pica_ti.body.rig import linear_blend_skinning, load_anny
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.cloth.garment import make_template
+from pica_ti.sim.metrics import frame_metrics
+from pica_ti.body.motion import make_motion
+from pica_ti.sim.rollout import body_proxy_faces
 
 #: target vertex count -> skirt edge length (m), measured: 787 vertices at 0.03 m
 SIZES = {"1k": 0.027, "5k": 0.0119, "20k": 0.006}
@@ -128,7 +128,7 @@ def machine() -> dict:
 
     import taichi
 
-    from . import runtime
+    from pica_ti import runtime
 
     cfg = runtime.ensure()
     return {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),

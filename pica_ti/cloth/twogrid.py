@@ -21,8 +21,9 @@ import numpy as np
 from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
-from . import mesh_ops, runtime
-from .energy import StepInputs
+from pica_ti import runtime
+from pica_ti.mesh import ops as mesh_ops
+from pica_ti.cloth.energy import StepInputs
 
 
 def cluster_labels(rest: np.ndarray, faces: np.ndarray, pinned: np.ndarray, count: int) -> np.ndarray:

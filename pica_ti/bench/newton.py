@@ -2,7 +2,7 @@
 
 Newton (the ``newton`` package, NVIDIA/Warp; the ``bench`` extra, ``pip install -e .[bench]``)
 has two particle cloth solvers, VBD (vertex block descent) and XPBD. This module builds the
-same skirt as :mod:`pica_ti.bench_cloth` in Newton, drives the same pinned waist, steps both
+same skirt as :mod:`pica_ti.bench.cloth` in Newton, drives the same pinned waist, steps both
 solvers on Warp's ``cpu`` device and compares them with pica_ti's settings in the same run.
 
 The scene: the bench_cloth skirt (``SIZES``) on the walking Anny body, gravity, dt = 1/30 s,
@@ -85,9 +85,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .bench_cloth import REFERENCE, SIZES, machine
-from .cloth import ClothModel, ClothState, make_stepper
-from .energy import GRAVITY
+from pica_ti.bench.cloth import REFERENCE, SIZES, machine
+from pica_ti.cloth.model import ClothModel, ClothState, make_stepper
+from pica_ti.cloth.energy import GRAVITY
 
 #: pica_ti rows, run on the same body-free scene
 PICA_SETTINGS = {
@@ -307,7 +307,7 @@ def run_newton_benchmark(quick: bool = False, sizes: list[str] | None = None) ->
     import warp as wp
     import newton
 
-    from .bench_cloth import _scene
+    from pica_ti.bench.cloth import _scene
 
     torch.set_num_threads(1)
     _warp()

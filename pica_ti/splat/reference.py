@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from .kernels.splat import (ALPHA_MAX, ALPHA_MIN, CLAMP_MARGIN, DILATION, POWER_MIN, SIGMA_CUT, T_MIN, TILE)
-from .render import DEFAULT_NEAR, RenderOutput, check_inputs
+from pica_ti.kernels.splat import (ALPHA_MAX, ALPHA_MIN, CLAMP_MARGIN, DILATION, POWER_MIN, SIGMA_CUT, T_MIN, TILE)
+from pica_ti.splat.render import DEFAULT_NEAR, RenderOutput, check_inputs
 
 
 def quat_to_rotmat_reference(q: torch.Tensor) -> torch.Tensor:

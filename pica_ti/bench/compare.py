@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bench_cloth import REFERENCE
-from .cloth import BodyFrame, ClothModel, ClothState, make_stepper
-from .errors import PicaError
+from pica_ti.bench.cloth import REFERENCE
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.errors import PicaError
 
 #: method name -> (stepper name, options). "reference" is the converged classical solver.
 METHODS = {
@@ -92,7 +92,7 @@ class SceneSetup:
 
 def setup_scene(scene, frames: int) -> SceneSetup:
     """Body frames and garment models of ``scene`` over ``frames`` frames."""
-    from .simulate import body_motion, body_proxy_faces
+    from pica_ti.sim.rollout import body_motion, body_proxy_faces
 
     G, body_x, faces = body_motion(scene.build_body(), scene.build_motion(frames), frames)
     models = [ClothModel.from_garment(g) for g in scene.build_garments()]
@@ -141,7 +141,7 @@ def one_step_errors(setup: SceneSetup, ref_traj: dict, methods: dict, states: in
 def compare_scene(scene, methods=DEFAULT_METHODS, frames: int | None = None, states: int = 8,
                   checkpoint=None, progress: bool = True) -> dict:
     """The comparison report of one scene: {method: metrics} (see the module docstring)."""
-    from .simulate import run_scene
+    from pica_ti.sim.rollout import run_scene
 
     n = frames or int(round(scene.fps)) + 1  # one second after the initial frame
     methods = list(methods)

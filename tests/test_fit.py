@@ -123,3 +123,26 @@ def test_fit_tool_writes_its_outputs(tiny_subject, tmp_path):
     # a second run into the same folder must not silently overwrite the checkpoint
     r2 = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r2.returncode == 2 and "pass --resume" in r2.stderr
+
+
+class _L1Perceptual(torch.nn.Module):
+    """A stand-in for an LPIPS export: mean absolute difference per image (N,)."""
+
+    def forward(self, a, b):
+        return (a - b).abs().mean(dim=(1, 2, 3))
+
+
+def test_fit_tool_runs_with_a_local_lpips_model(tiny_subject, tmp_path):
+    """--lpips-model FILE loads a TorchScript module and adds its loss (it died with a
+    NameError on the first step before the loss functions were imported)."""
+    model = tmp_path / "l1.pt"
+    torch.jit.script(_L1Perceptual()).save(str(model))
+    out = tmp_path / "run"
+    cmd = [sys.executable, str(ROOT / "tools" / "fit.py"), str(tiny_subject), "--out", str(out), "--iters", "3",
+           "--quiet", "--lpips-model", str(model), "--lambda-lpips", "0.5"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == 3
+    missing = subprocess.run(cmd[:-4] + ["--lpips-model", str(tmp_path / "none.pt")], capture_output=True, text=True,
+                             timeout=300)
+    assert missing.returncode == 2 and "none.pt" in missing.stderr and "Traceback" not in missing.stderr

@@ -182,7 +182,8 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     return n[0] if squeeze else n
 
 
-def _validate_phenotype(phenotype: dict, where: str) -> dict:
+def validate_phenotype(phenotype: dict, where: str) -> dict:
+    """The phenotype mapping checked against Anny's keys and ranges; SceneError naming ``where``."""
     out = {}
     for k, v in (phenotype or {}).items():
         if k not in PHENOTYPE_KEYS:
@@ -243,7 +244,7 @@ def load_anny(phenotype: dict | None = None, topology: str = "notoes_collapse10p
     """
     if topology not in ANNY_TOPOLOGIES:
         raise SceneError(f"{where}: topology {topology!r} is not one of {', '.join(ANNY_TOPOLOGIES)}")
-    ph = _validate_phenotype(phenotype or {}, where)
+    ph = validate_phenotype(phenotype or {}, where)
     return _anny_cached(topology, tuple(sorted(ph.items())))
 
 

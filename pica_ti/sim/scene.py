@@ -259,9 +259,9 @@ def load_scene(path: str | Path) -> Scene:
             "phenotype": {}}
     if not b.has("mesh"):
         b.string("model", "anny", ("anny",))
-        from pica_ti.body.rig import _validate_phenotype
+        from pica_ti.body.rig import validate_phenotype
 
-        body["phenotype"] = _validate_phenotype(b.mapping("phenotype"), f"{file}: body.phenotype")
+        body["phenotype"] = validate_phenotype(b.mapping("phenotype"), f"{file}: body.phenotype")
 
     graw = top.raw("garments", [])
     if graw is None:

@@ -7,7 +7,7 @@ pytest.importorskip("newton")
 
 from pica_ti.bench.newton import body_free, build_newton_model, newton_arrays  # noqa: E402
 from pica_ti.cloth.model import ClothModel  # noqa: E402
-from pica_ti.cloth.garment import Material  # noqa: E402
+from pica_ti.cloth.material import Material  # noqa: E402
 
 
 def _sheet(n=5, h=0.05):

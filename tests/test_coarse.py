@@ -16,7 +16,7 @@ from pica_ti import runtime
 from pica_ti.mesh import ops as mesh_ops
 from pica_ti.cloth.model import ClothModel
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
-from pica_ti.cloth.garment import Material
+from pica_ti.cloth.material import Material
 from pica_ti.kernels.energy import ClothKernels
 from pica_ti.cloth.twogrid import (_GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
                             two_grid_cycle)
@@ -77,7 +77,7 @@ def test_galerkin_matrix_matches_hessian_vector_products():
     m, K, inputs, x = case()
     K.set_inputs(inputs)
     K.set_x(x)
-    K._hessian()
+    K.update_hessian()
     lab = cluster_labels(m.rest, m.faces, m.pinned, 6)
     C, n = 6, m.num_vertices
     Hc = _GalerkinPlan(m, lab, C).assemble(K)

@@ -73,7 +73,8 @@ def test_front_analysis_against_a_brute_force_reading():
     """A hand-built report: a row is behind a classical setting exactly when that setting is at
     least as fast and as accurate and strictly better in one; the within-limits list drops
     settings whose rollouts fail the limits; non-classical rows never dominate."""
-    from pica_ti.bench.compare import LIMITS, METHODS, front_analysis
+    from pica_ti.bench.compare import LIMITS, front_analysis
+    from pica_ti.bench.methods import classical_methods
 
     def row(ms, err, pen=0.0, stretch=1.1, nan=False):
         return {"ms_per_frame": ms, "step_err_mean_mm": err, "penetration_fraction_max": pen,
@@ -86,7 +87,7 @@ def test_front_analysis_against_a_brute_force_reading():
     assert LIMITS == {"penetration_fraction_max": 0.01, "stretch_max": 1.5}  # what the rollout tests loop over
     fa = front_analysis(rep)
     assert "_scene" not in fa
-    classical = [k for k in rep if k in METHODS and METHODS[k][0] == "classical"]
+    classical = [k for k in rep if k in classical_methods()]
     for name, r in rep.items():
         if name.startswith("_"):
             continue

@@ -11,7 +11,7 @@ import torch
 from pica_ti import runtime
 from pica_ti.cloth.model import ClothModel, dihedral_angles, hinges_of
 from pica_ti.cloth.energy import ContactSet, StepInputs, TERMS, energy_terms_torch, material_params
-from pica_ti.cloth.garment import Material
+from pica_ti.cloth.material import Material
 from pica_ti.kernels.energy import ClothKernels, IncrementalPotential
 
 F64 = runtime.ensure().precision == "f64"
@@ -141,7 +141,7 @@ def test_jacobi_step_is_the_block_diagonal_newton_step_of_the_hessian(case):
     np.testing.assert_allclose(d, ref, rtol=tol, atol=tol * np.abs(ref).max())
     assert np.abs(d[~m.pinned]).min() > 0 and (d[m.pinned] == 0).all()
     # the slope it reports is g . d
-    np.testing.assert_allclose(K._jacobi_dir(), float(np.sum(g * d)), rtol=tol)
+    np.testing.assert_allclose(K.update_jacobi_dir(), float(np.sum(g * d)), rtol=tol)
 
 
 def test_single_spring_analytic():
@@ -195,8 +195,8 @@ def test_serial_loops_give_the_parallel_results(case):
     np.testing.assert_allclose(S.hessian_matvec(p, x), hp, rtol=tol["rtol"], atol=tol["rtol"] * np.abs(hp).max())
     for k in (K, S):
         k.set_x(x)
-        k._gradient(1)
-        k._hessian()
+        k.update_gradient(True)
+        k.update_hessian()
         k.pcg(40, 1e-8)
     dk = K.dx.to_numpy()
     np.testing.assert_allclose(S.dx.to_numpy(), dk, rtol=1e-6 if F64 else 1e-2, atol=1e-6 * np.abs(dk).max())

@@ -193,7 +193,8 @@ def tiny_setup(body):
 
     from pica_ti.body.rig import linear_blend_skinning
     from pica_ti.cloth.model import BodyFrame, ClothModel
-    from pica_ti.cloth.garment import Material, make_template
+    from pica_ti.cloth.garment import make_template
+    from pica_ti.cloth.material import Material
     from pica_ti.body.motion import make_motion
 
     g = make_template("skirt", body, {"edge_length": 0.06, "length": 0.3}, Material(), "skirt")

@@ -17,9 +17,10 @@ import warnings
 import numpy as np
 import pytest
 
-from pica_ti.bench.compare import LIMITS, make_method, one_step_errors, setup_scene
+from pica_ti.bench.compare import LIMITS, one_step_errors
+from pica_ti.bench.methods import make_method
 from pica_ti.sim.scene import SCENE_DIR, load_scene
-from pica_ti.sim.rollout import run_scene
+from pica_ti.sim.rollout import prepare, rollout, run_scene
 
 # measured with the default checkpoint (gnn_small_jitter.pt; the network alone, method
 # "neural") on 4 states each (README, "Neural stepper"): run 7.3 / 54 mm and gap 0.21, jump
@@ -37,11 +38,11 @@ def held_out():
         sc = load_scene(SCENE_DIR / "default.yaml")
         sc.motion = {"name": motion, "speed": 1.0, "params": {}, "file": None}
         frames = 14
-        setup = setup_scene(sc, frames)
-        ref_roll = run_scene(sc, frames=frames, progress=False)
+        setup = prepare(sc, frames)
+        ref_roll = rollout(None, setup)
         methods = {name: make_method(name, 1) for name in ("reference", "neural", "neural+c128", "neural+cycle",
                                                            "skinned")}
-        out[motion] = one_step_errors(setup, ref_roll.garments, methods, states=4)
+        out[motion] = one_step_errors(setup, ref_roll.x, methods, states=4)
     return out
 
 

@@ -10,10 +10,11 @@ import torch
 from scipy.optimize import minimize
 
 from pica_ti import runtime
-from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
+from pica_ti.cloth.stepper import make_stepper
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs, energy_terms_torch, material_params
 from pica_ti.errors import PicaError
-from pica_ti.cloth.garment import Material
+from pica_ti.cloth.material import Material
 
 F64 = runtime.ensure().precision == "f64"
 NOBODY = BodyFrame(np.zeros((3, 3)), np.zeros((0, 3), np.int64), torch.eye(4, dtype=torch.float64)[None])
@@ -197,7 +198,7 @@ def test_bad_solver_settings_are_clear():
 def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     """A body part outside the precomputed proxy still collides once the cloth comes near it:
     its faces join the proxy and the contact is the exact nearest point on it."""
-    from pica_ti.cloth.classical import ContactSettings, _BodyContacts
+    from pica_ti.cloth.contacts import BodyContacts, ContactSettings
 
     body = np.array([[-0.1, -0.1, 0], [0.1, -0.1, 0], [0, 0.1, 0],      # face 0, in the proxy
                      [0.9, -0.1, 0], [1.1, -0.1, 0], [1.0, 0.1, 0]])    # face 1, outside it
@@ -205,7 +206,7 @@ def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     v, f, _ = sheet(3, size=0.02)
     m = model(v, f, [])
     m.body_proxy = np.array([0])
-    bc = _BodyContacts(m, faces, len(body))
+    bc = BodyContacts(m, faces, len(body))
     s = ContactSettings()
     free = np.ones(len(v), bool)
     far = v + [0.5, 0, 0.5]  # 0.5 m above the gap between the faces: out of every reach
@@ -219,7 +220,7 @@ def test_body_proxy_grows_where_the_cloth_reaches_uncovered_body():
     np.testing.assert_allclose(c.point, near * [1, 1, 0], atol=1e-6)
     np.testing.assert_allclose(c.normal, np.tile([0, 0, 1.0], (len(v), 1)), atol=1e-6)
     m.body_proxy = np.zeros(0, np.int64)  # an empty proxy: the scene has no body contact
-    bc = _BodyContacts(m, faces, len(body))
+    bc = BodyContacts(m, faces, len(body))
     assert not bc.contacts(near, body, body, s, free).active.any() and bc.grown == 0
 
 

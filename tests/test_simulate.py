@@ -105,21 +105,22 @@ def test_checkpoint_resume_gives_the_same_result(tmp_path):
     scene = load_scene("default")
     full = simulate.run_scene(scene, "classical", 7, progress=False)
     ckpt = tmp_path / "ckpt.pkl"
-    calls = {"n": 0}
-    orig = simulate._frame
+    from pica_ti.cloth.classical import ImplicitEulerStepper
 
-    def interrupting(t, *a, **k):
-        calls["n"] += 1
-        if t == 5:
-            raise KeyboardInterrupt
-        return orig(t, *a, **k)
+    class Interrupting(ImplicitEulerStepper):
+        """The scene's classical stepper, interrupted in its fifth frame (as Ctrl-C would)."""
 
-    simulate._frame = interrupting
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            simulate.run_scene(scene, "classical", 7, progress=False, checkpoint=ckpt, checkpoint_every=2)
-    finally:
-        simulate._frame = orig
+        calls = 0
+
+        def step(self, *a, **k):
+            Interrupting.calls += 1
+            if Interrupting.calls == 5:
+                raise KeyboardInterrupt
+            return super().step(*a, **k)
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate.run_scene(scene, frames=7, progress=False, checkpoint=ckpt, checkpoint_every=2,
+                           stepper_obj=Interrupting(substeps=scene.substeps))
     assert ckpt.is_file()
     res = simulate.run_scene(scene, "classical", 7, progress=False, checkpoint=ckpt, checkpoint_every=2)
     assert not ckpt.exists()  # removed once complete

@@ -20,8 +20,9 @@ from pica_ti.errors import PicaError  # noqa: E402
 
 
 def main(argv=None) -> int:
-    from pica_ti.bench.compare import (DEFAULT_METHODS, METHODS, add_front_analysis, compare_scene, plot_speed_vs_error,
-                                 report_markdown)
+    from pica_ti.bench.compare import add_front_analysis, compare_scene, plot_speed_vs_error, report_markdown
+    from pica_ti.bench.methods import COMPARE_DEFAULT as DEFAULT_METHODS
+    from pica_ti.bench.methods import METHODS
     from pica_ti.io import atomic_write_json
     from pica_ti.sim.scene import load_scene
 

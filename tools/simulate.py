@@ -27,7 +27,7 @@ def main(argv=None) -> int:
                     help="continue from DIR/.checkpoint.pkl if an interrupted run of the same scene left one")
     args = ap.parse_args(argv)
 
-    from pica_ti.cloth.model import STEPPERS
+    from pica_ti.cloth.stepper import STEPPERS
     from pica_ti.errors import PicaError
     from pica_ti.sim.scene import load_scene
     from pica_ti.sim.rollout import run_scene, write_result

@@ -23,85 +23,17 @@ own rollouts stay within the limits). A method with an empty list is on or beyon
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-from pica_ti.bench.cloth import REFERENCE
-from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
-from pica_ti.errors import PicaError
+from pica_ti.bench.methods import COMPARE_DEFAULT, classical_methods, make_method
+from pica_ti.cloth.model import ClothState
+from pica_ti.sim.rollout import Setup
 
-#: method name -> (stepper name, options). "reference" is the converged classical solver.
-METHODS = {
-    "reference": ("classical", dict(REFERENCE)),  # the cloth benchmark's converged setting
-    "classical": ("classical", {}),
-    "classical-n3": ("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64)),
-    "classical-n2": ("classical", dict(newton_iters=2, first_pass_iters=1, cg_iters=64)),
-    "classical-n1": ("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1)),
-    # no Newton: per contact pass a two-grid cycle (Galerkin step over 128 clusters, Jacobi
-    # smoothing: 1 step in the first pass, 3 in the second, Galerkin step); the same cycle as
-    # the neural stepper's, from the inertial guess instead of the network's answer
-    "classical-2grid": ("classical", dict(solver="twogrid", clusters=128, smooth=3)),
-    # the network with its safeguards; the stepper's default adds the two-grid cycle (neural+cycle)
-    "neural": ("neural", dict(coarse=0)),
-    "neural-raw": ("neural", dict(project_collisions=False, strain_limit=None, coarse=0)),
-    "neural+n1": ("neural", dict(refine=1, refine_cg=32, coarse=0)),  # the same solver work as classical-n1
-    "neural+c128": ("neural", dict(coarse=128, smooth=0)),  # plus one frictionless Galerkin step (128 clusters)
-    "neural+c128+n1": ("neural", dict(coarse=128, smooth=0, refine=1, refine_cg=32)),
-    # the stepper's default: a two-grid cycle with friction (lagged from the network's base)
-    # after the network: Galerkin step, then twice 3 Jacobi smoothing steps and a Galerkin step
-    "neural+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2)),
-    "neural+cycle1": ("neural", dict(coarse=128, smooth=3, sweeps=1)),  # one smoothing sweep
-    "neural+cycle4": ("neural", dict(coarse=128, smooth=3, sweeps=4)),  # four
-    # the ablation: the same stepper with the network's answer replaced by its base
-    "jacobi+cycle": ("neural", dict(coarse=128, smooth=3, sweeps=2, use_network=False)),
-    "jacobi+cycle4": ("neural", dict(coarse=128, smooth=3, sweeps=4, use_network=False)),
-    "jacobi+c128": ("neural", dict(coarse=128, smooth=0, use_network=False)),  # neural+c128 without the network
-    "skinned": ("skinned", {}),
-}
 #: rollout health limits (tests/test_hard_cases.py and the neural rollouts assert the same)
 LIMITS = {"penetration_fraction_max": 0.01, "stretch_max": 1.5}
 
-DEFAULT_METHODS = ("reference", "classical", "classical-n3", "classical-n2", "classical-n1", "classical-2grid",
-                   "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
-                   "jacobi+cycle", "jacobi+cycle4", "jacobi+c128", "skinned")
 
-
-def make_method(name: str, substeps, checkpoint=None):
-    """A configured stepper for comparison method ``name`` (see METHODS)."""
-    if name not in METHODS:
-        raise PicaError(f"unknown method {name!r} (expected one of {', '.join(METHODS)})")
-    stepper, opts = METHODS[name]
-    opts = dict(opts)
-    if stepper == "neural" and checkpoint is not None:
-        opts["checkpoint"] = checkpoint
-    st = make_stepper(stepper, **({} if stepper == "skinned" else {"substeps": substeps}), **opts)
-    st.name = name
-    return st
-
-
-@dataclass
-class SceneSetup:
-    """A scene's garment models, body frames and dt (built once, shared by all methods)."""
-
-    name: str
-    dt: float
-    models: list
-    frames: list
-
-
-def setup_scene(scene, frames: int) -> SceneSetup:
-    """Body frames and garment models of ``scene`` over ``frames`` frames."""
-    from pica_ti.sim.rollout import body_motion, body_proxy_faces
-
-    G, body_x, faces = body_motion(scene.build_body(), scene.build_motion(frames), frames)
-    models = [ClothModel.from_garment(g) for g in scene.build_garments()]
-    for m in models:
-        m.body_proxy = body_proxy_faces(m, G, body_x, faces)
-    return SceneSetup(scene.name, 1.0 / scene.fps, models, [BodyFrame(body_x[t], faces, G[t]) for t in range(frames)])
-
-
-def one_step_errors(setup: SceneSetup, ref_traj: dict, methods: dict, states: int) -> dict:
+def one_step_errors(setup: Setup, ref_traj: dict, methods: dict, states: int) -> dict:
     """Per method: step_err_mean_mm, step_err_max_mm, energy_gap (means over sampled states).
 
     ref_traj: garment name -> (T,N,3) reference positions; velocities are taken as backward
@@ -138,30 +70,29 @@ def one_step_errors(setup: SceneSetup, ref_traj: dict, methods: dict, states: in
             for name, a in acc.items()}
 
 
-def compare_scene(scene, methods=DEFAULT_METHODS, frames: int | None = None, states: int = 8,
+def compare_scene(scene, methods=COMPARE_DEFAULT, frames: int | None = None, states: int = 8,
                   checkpoint=None, progress: bool = True) -> dict:
     """The comparison report of one scene: {method: metrics} (see the module docstring)."""
-    from pica_ti.sim.rollout import run_scene
+    from pica_ti.sim.rollout import prepare, rollout, summarise_rollout
 
     n = frames or int(round(scene.fps)) + 1  # one second after the initial frame
     methods = list(methods)
     if "reference" not in methods:
         methods.insert(0, "reference")
     steppers = {name: make_method(name, scene.substeps, checkpoint) for name in methods}
-    setup = setup_scene(scene, n)
+    setup = prepare(scene, n, stepper="classical")  # every garment simulated (with a proxy)
     rolls = {}
     for name in methods:
-        res = run_scene(scene, frames=n, progress=progress, stepper_obj=steppers[name])
-        rolls[name] = res
-    ref = rolls["reference"]
+        roll = rollout(steppers[name], setup, progress=progress, desc=f"{scene.name} [{name}]")
+        rolls[name] = (roll, summarise_rollout(scene, name, setup, roll))
+    ref = rolls["reference"][0]
     # one-step comparisons at the scene's dt without substeps: the same step for everyone
     one = {name: make_method(name, 1, checkpoint) for name in methods}
-    steps = one_step_errors(setup, ref.garments, one, states)
+    steps = one_step_errors(setup, ref.x, one, states)
     report = {}
     for name in methods:
-        r = rolls[name]
-        m = r.metrics
-        last = {g: np.linalg.norm(r.garments[g][-1] - ref.garments[g][-1], axis=1).mean() * 1000.0 for g in r.garments}
+        r, m = rolls[name]
+        last = {g: np.linalg.norm(r.x[g][-1] - ref.x[g][-1], axis=1).mean() * 1000.0 for g in r.x}
         report[name] = {"ms_per_frame": m["ms_per_frame"], "rollout_err_mm": float(np.mean(list(last.values()))),
                         "rollout_seconds": (n - 1) / scene.fps,
                         "penetration_fraction_max": m["penetration_fraction_max"], "stretch_max": m["stretch_max"],
@@ -181,9 +112,10 @@ def within_limits(metrics: dict) -> bool:
 def front_analysis(report: dict) -> dict:
     """Per method of ``report`` ({method: metrics}, keys starting with '_' skipped):
     within_limits, dominated_by and dominated_by_within_limits (see the module docstring).
-    Classical settings are the methods METHODS runs with the classical stepper."""
+    Classical settings are the registered methods that run the classical stepper."""
     rows = {k: v for k, v in report.items() if not k.startswith("_")}
-    classical = [k for k in rows if k in METHODS and METHODS[k][0] == "classical"]
+    known = set(classical_methods())
+    classical = [k for k in rows if k in known]
     ok = {k: within_limits(v) for k, v in rows.items()}
     out = {}
     for name, r in rows.items():

@@ -73,7 +73,7 @@ Errors (all in mm, mean / max over vertices):
   (same solver, 8 substeps and many iterations), against that run's next frame;
 * ``self_rollout_err_05s``/``_1s``: rollout against the same run after 0.5 s and 1 s;
 * ``ref_step_err``, ``ref_rollout_err_*``: the same against pica_ti's converged reference
-  (``make_stepper("classical", **bench_cloth.REFERENCE)``); for Newton's solvers this mixes
+  (the registered method ``reference``); for Newton's solvers this mixes
   model/scheme mismatch with solver error, so it is reported separately;
 * ``stretch_max``: the largest edge length over rest length over the rollout; ``any_nan``.
 """
@@ -85,16 +85,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pica_ti.bench.cloth import REFERENCE, SIZES, machine
-from pica_ti.cloth.model import ClothModel, ClothState, make_stepper
+from pica_ti.bench.cloth import SIZES, machine, skirt_walk_setup
+from pica_ti.bench.methods import METHODS, NEWTON_PICA, REFERENCE, make_method
+from pica_ti.cloth.model import ClothModel, ClothState
 from pica_ti.cloth.energy import GRAVITY
 
-#: pica_ti rows, run on the same body-free scene
-PICA_SETTINGS = {
-    "pica_ti implicit n1 cg30": dict(newton_iters=1, cg_iters=32, contact_passes=1),
-    "pica_ti implicit n2 cg50": dict(newton_iters=2, cg_iters=48),
-    "pica_ti implicit n8 cg128 (default)": dict(),
-}
+#: pica_ti rows, run on the same body-free scene: registered methods (pica_ti.bench.methods)
+PICA_SETTINGS = {f"pica_ti {METHODS[k].label}": k for k in NEWTON_PICA}
 #: Newton solver -> (iterations, substeps) settings timed against error. Newton's XPBD adds
 #: the constraint corrections without averaging (Jacobi); on this mesh and material it diverges
 #: at few substeps (and, at 64 substeps, already with 2 iterations), so its rows use many
@@ -235,8 +232,8 @@ def _stretch(x, m):
 
 
 class _PicaRunner:
-    def __init__(self, m, opts):
-        self.st = make_stepper("classical", **opts)
+    def __init__(self, method: str):
+        self.st = make_method(method)
 
     def step(self, m, s, fb0, fb1, pin0, pin1, dt):
         return self.st.step(m, s, fb0, fb1, dt)
@@ -307,8 +304,6 @@ def run_newton_benchmark(quick: bool = False, sizes: list[str] | None = None) ->
     import warp as wp
     import newton
 
-    from pica_ti.bench.cloth import _scene
-
     torch.set_num_threads(1)
     _warp()
     fps = 30.0
@@ -322,19 +317,20 @@ def run_newton_benchmark(quick: bool = False, sizes: list[str] | None = None) ->
            "newton_converged": {k: {"iterations": v[0], "substeps": v[1]} for k, v in NEWTON_CONVERGED.items()},
            "rows": []}
     for size in sizes:
-        m, fb = _scene(SIZES[size], frames, fps)
-        m = body_free(m)
+        setup = skirt_walk_setup(SIZES[size], frames, fps)
+        m, fb = body_free(setup.models[0]), setup.frames
         pins = [m.skinned(f.transforms) for f in fb]
         n_runs = 1 + len(PICA_SETTINGS) + 1 + sum(1 + len(v) for v in nsets.values())
         bar = tqdm(total=(frames - 1) * n_runs, desc=f"newton {size} ({m.num_vertices} verts)")
-        pref, pt, pstr = _rollout(_PicaRunner(m, REFERENCE), m, fb, pins, dt, bar)
+        pref, pt, pstr = _rollout(_PicaRunner("reference"), m, fb, pins, dt, bar)
         out["rows"].append(_row("pica_ti reference (tight tolerance)", m, "pica_ti", REFERENCE["newton_iters"], 1,
                                 pt, pref, pstr, pref, pref, None, None, fps) | {"size": size})
-        for name, opts in PICA_SETTINGS.items():
-            r = _PicaRunner(m, opts)
+        for name, key in PICA_SETTINGS.items():
+            r = _PicaRunner(key)
             st, tt, sx = _rollout(r, m, fb, pins, dt, bar)
             e = _one_frame(r, m, fb, pins, pref, dt)
-            out["rows"].append(_row(name, m, "pica_ti", opts.get("newton_iters", 8), 1, tt, st, sx, pref, pref, e,
+            out["rows"].append(_row(name, m, "pica_ti", METHODS[key].options.get("newton_iters", 8), 1, tt, st, sx,
+                                    pref, pref, e,
                                     e, fps) | {"size": size})
         # model-match check: VBD at pica_ti's dt, iterated far
         it, sub = VBD_FIXED_POINT

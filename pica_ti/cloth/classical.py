@@ -13,140 +13,24 @@ eigenvalue of M^-1 H, by power iteration on the same Hessian kernels, with the c
 penalty's stiffness at a bounded depth), body motion interpolated within the frame.
 """
 import math
-from dataclasses import dataclass, field
+import os
+from dataclasses import dataclass
 
 import numpy as np
 
-from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, Stepper
+from pica_ti.cloth.contacts import BodyContacts, ContactSettings
 from pica_ti.cloth.energy import ContactSet, StepInputs
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
+from pica_ti.cloth.stepper import FrameMotion, GarmentCache, Stepper, Substep, check_substeps
 from pica_ti.errors import PicaError
-import os
-
 from pica_ti.kernels.energy import ClothKernels
 
 DEBUG = bool(os.environ.get("PICA_TI_DEBUG_NEWTON"))
 
 
-@dataclass
-class ContactSettings:
-    """Collision penalty constants: kappa J/m^3, eps m (offset of Eq. 15), radius m (query
-    reach), eps_u m (friction smoothing width)."""
-
-    kappa: float = 1.0e6
-    eps: float = 0.003
-    radius: float = 0.04
-    eps_u: float = 1.0e-4
-
-
-def _check_dt(name: str, dt) -> float:
-    if not isinstance(dt, (int, float)) or isinstance(dt, bool) or not math.isfinite(dt) or dt <= 0:
-        raise PicaError(f"stepper '{name}': dt must be a positive finite number of seconds, got {dt!r}")
-    return float(dt)
-
-
-class _BodyContacts:
-    """Per-garment body collider over the garment's body proxy faces.
-
-    The proxy (``ClothModel.body_proxy``, chosen before the run from the skinned garment) is
-    a guess of where the cloth can touch the body. Cloth driven far from its skinned place
-    (a spinning dress's hem swinging onto the shins) can reach faces outside it, which the
-    collider would not see at all: so at the start of every step the body vertices outside
-    the proxy that lie within ``radius + PROXY_GUARD`` of the cloth have their faces added
-    and the collider is rebuilt (``grown`` counts the rebuilds). An empty proxy means no
-    body contact at all and never grows."""
-
-    #: m beyond the contact radius at which uncovered body parts are added to the proxy
-    PROXY_GUARD = 0.10
-
-    def __init__(self, model: ClothModel, body_faces: np.ndarray, num_body_vertices: int):
-        self.all_faces = np.asarray(body_faces).reshape(-1, 3)
-        self.num_body_vertices = num_body_vertices
-        self.grown = 0
-        self.in_proxy = None  # None: every face (nothing to grow)
-        if model.body_proxy is not None and len(model.body_proxy) < len(self.all_faces):
-            self.in_proxy = np.zeros(len(self.all_faces), bool)
-            self.in_proxy[np.asarray(model.body_proxy, np.int64)] = True
-        self._build()
-
-    def _build(self) -> None:
-        faces = self.all_faces if self.in_proxy is None else self.all_faces[self.in_proxy]
-        self.faces = faces
-        # body vertices no proxy face touches: the only candidates for growing it
-        covered = np.zeros(self.num_body_vertices, bool)
-        covered[faces.ravel()] = True
-        self.uncovered = np.flatnonzero(~covered)
-        self.collider = None
-        if len(faces):  # no body within reach: no collider is allocated at all
-            from pica_ti.kernels.collision import BodyCollider
-
-            self.collider = BodyCollider(faces, self.num_body_vertices)
-
-    def _grow(self, x: np.ndarray, body: np.ndarray, radius: float) -> None:
-        """Add the faces of uncovered body vertices near the cloth x (N,3) to the proxy."""
-        out = self.uncovered
-        if self.in_proxy is None or not self.in_proxy.any() or not len(out):
-            return
-        from scipy.spatial import cKDTree
-
-        d, _ = cKDTree(x).query(body[out], distance_upper_bound=radius + self.PROXY_GUARD)
-        near = np.zeros(len(body), bool)
-        near[out[np.isfinite(d)]] = True
-        add = near[self.all_faces].any(1) & ~self.in_proxy
-        if add.any():
-            self.in_proxy |= add
-            self.grown += 1
-            self._build()
-
-    def contacts(self, x: np.ndarray, body_now: np.ndarray, body_next: np.ndarray, s: ContactSettings,
-                 free: np.ndarray, track: bool = True, grow: bool = True) -> ContactSet:
-        """Contacts of points x (N,3) for a step that moves the body from ``body_now`` to
-        ``body_next`` (V,3).
-
-        track=True (start of a step): the nearest body point is found on ``body_now``, where
-        x is known to be outside, and carried with the body surface to ``body_next`` (same
-        face and barycentric coordinates; normal of the moved surface). A fast limb then
-        pushes the cloth along with it instead of passing through it between two frames
-        (HOOD's supplement reports the same: correspondences from time t).
-        track=False: nearest points on ``body_next`` itself (for a solution at the end of
-        the step). grow (with track): first extend the proxy where the cloth nears
-        uncovered body parts (see the class docstring)."""
-        from pica_ti.mesh import ops as mesh_ops
-
-        if track and grow:
-            self._grow(x, body_now, s.radius)
-        if self.collider is None:
-            return ContactSet.empty(len(x))
-        self.collider.update(body_now if track else body_next)
-        q = self.collider.query(x, s.radius)
-        act = (q["face"] >= 0) & free
-        tri = self.faces[np.maximum(q["face"], 0)]
-        p0 = np.einsum("nk,nkj->nj", q["bary"], body_now[tri])
-        p1 = np.einsum("nk,nkj->nj", q["bary"], body_next[tri])
-        if track:
-            vn = mesh_ops.vertex_normals(body_next, self.all_faces)
-            normal = np.einsum("nk,nkj->nj", q["bary"], vn[tri])
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        else:
-            normal = q["normal"]
-        point = np.where(act[:, None], p1, 0.0)
-        normal = np.where(act[:, None], normal, 0.0)
-        motion = np.where(act[:, None], p1 - p0, 0.0)
-        gap = np.einsum("ij,ij->i", x - point, normal)
-        lam = np.where(act, 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2, 0.0)
-        return ContactSet(point, normal, act, lam, motion)
-
-
-class _Cache:
-    """Per-model Taichi kernels and colliders, built on first use."""
-
-    def __init__(self):
-        self._k = {}
-
-    def get(self, model: ClothModel, body: BodyFrame):
-        key = id(model)
-        if key not in self._k:
-            self._k[key] = (ClothKernels(model), _BodyContacts(model, body.faces, len(body.vertices)))
-        return self._k[key]
+def garment_solver_data(model: ClothModel, body: BodyFrame) -> tuple[ClothKernels, BodyContacts]:
+    """A garment's energy kernels and body contact tracker (what both classical steppers cache)."""
+    return ClothKernels(model), BodyContacts(model, body.faces, len(body.vertices))
 
 
 @dataclass
@@ -186,22 +70,21 @@ class ImplicitEulerStepper(Stepper):
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
         if not (isinstance(tol, (int, float)) and tol > 0) or not (isinstance(cg_tol, (int, float)) and 0 < cg_tol < 1):
             raise PicaError(f"stepper '{self.name}': tol must be > 0 and cg_tol in (0, 1), got {tol!r}, {cg_tol!r}")
-        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
-            raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        check_substeps(self.name, substeps)
         if linear_solver not in ("direct", "pcg"):
             raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct' or 'pcg', got {linear_solver!r}")
         if solver not in ("newton", "twogrid"):
             raise PicaError(f"stepper '{self.name}': solver must be 'newton' or 'twogrid', got {solver!r}")
         self.linear_solver = linear_solver
         self.solver, self.clusters, self.smooth = solver, clusters, smooth
-        self._labels: dict[int, np.ndarray] = {}
         self.newton_iters, self.tol, self.cg_iters, self.cg_tol = newton_iters, tol, cg_iters, cg_tol
         self.substeps = substeps
         self.contact = contact or ContactSettings()
         self.contact_passes = contact_passes
         # the first contact pass only predicts where the cloth goes; the last one converges
         self.first_pass_iters = newton_iters if first_pass_iters is None else min(first_pass_iters, newton_iters)
-        self.cache = _Cache()
+        self.cache = GarmentCache(garment_solver_data)
+        self.cluster_cache = GarmentCache(self._cluster_labels)
         self.report = StepReport()
         self.last_inputs: StepInputs | None = None
 
@@ -220,29 +103,19 @@ class ImplicitEulerStepper(Stepper):
         self.report = rep
         return x
 
-    def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
-             dt: float) -> ClothState:
-        dt = _check_dt(self.name, dt)
-        state.check(f"stepper '{self.name}': input state of '{model.name}'")
-        K, contacts = self.cache.get(model, body_now)
-        target_now = model.skinned(body_now.transforms)
-        target_next = model.skinned(body_next.transforms)
-        n = self.auto_substeps(model, target_now, target_next) if self.substeps == "auto" else self.substeps
-        h = dt / n
-        x, v = state.x.copy(), state.v.copy()
-        rep = StepReport(substeps=n)
-        for k in range(n):
-            a0, a1 = k / n, (k + 1) / n
-            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
-            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
-            pin = (1 - a1) * target_now + a1 * target_next
-            x_new = self._solve(K, contacts, model, x, v, h, b0, b1, pin, rep)
-            v = (x_new - x) / h
-            x = x_new
-        self.report = rep
-        out = ClothState(x, v)
-        out.check(f"stepper '{self.name}': result for '{model.name}'")
-        return out
+    def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
+        if self.substeps == "auto":
+            return self.auto_substeps(model, frame.target_now, frame.target_next)
+        return self.substeps
+
+    def begin_frame(self, model: ClothModel, frame: FrameMotion, n: int) -> None:
+        self.report = StepReport(substeps=n)
+
+    def substep(self, model: ClothModel, x: np.ndarray, v: np.ndarray, sub: Substep,
+                frame: FrameMotion) -> tuple[np.ndarray, np.ndarray]:
+        K, contacts = self.cache.get(model, frame.body_now)
+        x_new = self._solve(K, contacts, model, x, v, sub.h, sub.body0, sub.body1, sub.pin, self.report)
+        return x_new, (x_new - x) / sub.h
 
     MAX_AUTO_SUBSTEPS = 16
 
@@ -260,7 +133,7 @@ class ImplicitEulerStepper(Stepper):
         n = int(math.ceil(rel / (0.5 * model.rest_lengths.min())))
         return max(1, min(n, ImplicitEulerStepper.MAX_AUTO_SUBSTEPS))
 
-    def _solve(self, K: ClothKernels, contacts: _BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep,
+    def _solve(self, K: ClothKernels, contacts: BodyContacts, model, x_t, v_t, dt, body0, body1, pin, rep,
                guess: np.ndarray | None = None):
         """One implicit step. Pass 1 takes the contacts of x_t and no friction; pass 2 (if
         there is friction or the solution reached new contacts) re-takes the contacts at the
@@ -297,14 +170,18 @@ class ImplicitEulerStepper(Stepper):
             cset = new  # its lam is the penalty force at the pass-1 solution
         return x
 
+    def _cluster_labels(self, model: ClothModel, _body) -> np.ndarray:
+        from pica_ti.cloth.twogrid import cluster_labels
+
+        return cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
+
     def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
                  smooth: int) -> np.ndarray:
-        from pica_ti.cloth.twogrid import cluster_labels, two_grid_cycle
+        from pica_ti.cloth.twogrid import two_grid_cycle
 
-        if id(model) not in self._labels:
-            self._labels[id(model)] = cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
+        labels = self.cluster_cache.get(model, None)
         # x arrives pinned (_solve), and every stage keeps the pinned rows
-        x = two_grid_cycle(K, model, inputs, x, self._labels[id(model)], smooth)
+        x = two_grid_cycle(K, model, inputs, x, labels, smooth)
         rep.energy = K.energy(x)
         return x
 
@@ -313,8 +190,8 @@ class ImplicitEulerStepper(Stepper):
         K.pin()
         E = K.energy()
         for it in range(iters):
-            K._gradient(1)
-            K._hessian()
+            K.update_gradient(free_only=True)
+            K.update_hessian()
             if self.linear_solver == "direct":
                 ok = K.direct()
                 if not ok:  # a failed factorisation falls back to CG for this iteration
@@ -362,29 +239,30 @@ class SymplecticEulerStepper(Stepper):
 
     def __init__(self, substeps: int | str = "auto", safety: float = 0.5, contact: ContactSettings | None = None,
                  query_every: int = 4, max_substeps: int = 5000):
-        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
-            raise PicaError(f"stepper '{self.name}': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        check_substeps(self.name, substeps)
         if not (0 < safety <= 1):
             raise PicaError(f"stepper '{self.name}': safety must be in (0, 1], got {safety!r}")
         self.substeps, self.safety = substeps, safety
         self.contact = contact or ContactSettings()
         self.query_every, self.max_substeps = query_every, max_substeps
-        self.cache = _Cache()
-        self._bound = {}
+        self.cache = GarmentCache(garment_solver_data)
+        self._bounds = GarmentCache(self._stability_bound)
         self.report = StepReport()
 
     def stability_bound(self, model: ClothModel, K: ClothKernels) -> dict:
         """omega_max (rad/s) of M^-1 H at the rest shape plus the contact stiffness at the
-        deepest violation we allow (eps + 1 cm), and the resulting largest stable substep."""
-        if id(model) in self._bound:
-            return self._bound[id(model)]
+        deepest violation we allow (eps + 1 cm), and the resulting largest stable substep
+        dt_max (s); computed once per garment with its kernels K."""
+        return self._bounds.get(model, K)
+
+    def _stability_bound(self, model: ClothModel, K: ClothKernels) -> dict:
         s = self.contact
         n = model.num_vertices
         x = model.rest
         K.set_inputs(StepInputs(x, np.zeros_like(x), 1.0, x, ContactSet.empty(n), s.kappa, s.eps, s.eps_u,
                                 0.0, 0.0), inertia=False, friction=False)
         K.set_x(x)
-        K._hessian()
+        K.update_hessian()
         m = model.masses()
         free = ~model.pinned
         rng = np.random.default_rng(0)
@@ -394,7 +272,7 @@ class SymplecticEulerStepper(Stepper):
         for _ in range(40):
             p /= np.sqrt((p * p * m[:, None]).sum())  # M-normalised
             K.p.from_numpy(p.astype(K.np_real))
-            K._matvec(K.p, K.Ap)
+            K.apply_hessian(K.p, K.Ap)
             q = K.Ap.to_numpy() / m[:, None]
             lam = float((q * p * m[:, None]).sum())
             p = q
@@ -405,62 +283,58 @@ class SymplecticEulerStepper(Stepper):
         mat = model.material
         c = math.sqrt(max(mat.stretch, mat.shear) * 2.0 / mat.density)
         out = {"omega_max": math.sqrt(omega2), "dt_max": dt_max, "dt_cfl": float(model.rest_lengths.min() / c)}
-        self._bound[id(model)] = out
         return out
 
-    def step(self, model, state, body_now, body_next, dt):
-        dt = _check_dt(self.name, dt)
-        state.check(f"stepper '{self.name}': input state of '{model.name}'")
-        K, contacts = self.cache.get(model, body_now)
-        if self.substeps == "auto":
-            b = self.stability_bound(model, K)
-            n = int(math.ceil(dt / (self.safety * b["dt_max"])))
-            if n > self.max_substeps:
-                raise PicaError(f"stepper '{self.name}': the stability bound asks for {n} substeps per frame "
-                                f"(max {self.max_substeps}); use the implicit stepper")
-        else:
-            n = self.substeps
-        h = dt / n
+    def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
+        if self.substeps != "auto":
+            return self.substeps
+        K, _ = self.cache.get(model, frame.body_now)
+        b = self.stability_bound(model, K)
+        n = int(math.ceil(frame.dt / (self.safety * b["dt_max"])))
+        if n > self.max_substeps:
+            raise PicaError(f"stepper '{self.name}': the stability bound asks for {n} substeps per frame "
+                            f"(max {self.max_substeps}); use the implicit stepper")
+        return n
+
+    def begin_frame(self, model: ClothModel, frame: FrameMotion, n: int) -> None:
+        self.report = StepReport(substeps=n)
+        self._cset = None  # contact planes, queried every query_every substeps
+
+    def substep(self, model: ClothModel, x: np.ndarray, v: np.ndarray, sub: Substep,
+                frame: FrameMotion) -> tuple[np.ndarray, np.ndarray]:
+        K, contacts = self.cache.get(model, frame.body_now)
+        k, h = sub.index, sub.h
         s = self.contact
         mat = model.material
         m = model.masses()[:, None]
         free = ~model.pinned
-        t_now = model.skinned(body_now.transforms)
-        t_next = model.skinned(body_next.transforms)
-        x, v = state.x.copy(), state.v.copy()
-        cset = None
-        for k in range(n):
-            a0, a1 = k / n, (k + 1) / n
-            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
-            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
-            if cset is None or k % self.query_every == 0:
-                cset = contacts.contacts(x, b0, b1, s, free, grow=k == 0)  # grow once a frame
-                frame_motion = cset.motion
-            else:
-                cset.point = cset.point + frame_motion  # planes ride with the body
-            K.set_inputs(StepInputs(x - v * h, np.zeros_like(x), h, t_next, cset, s.kappa, s.eps, s.eps_u,
-                                    mat.damping, 0.0), inertia=False, friction=False)
-            K.set_x(x)
-            K._gradient(1)
-            f = -K.grad.to_numpy().astype(np.float64)
-            v_new = v + h * f / m
-            if mat.friction > 0 and cset.active.any():
-                a = cset.active
-                nrm = cset.normal[a]
-                gap = np.einsum("ij,ij->i", x[a] - cset.point[a], nrm)
-                dvn = h * 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2 / m[a, 0]
-                vb = frame_motion[a] / h
-                rel = v_new[a] - vb
-                rt = rel - np.einsum("ij,ij->i", rel, nrm)[:, None] * nrm
-                rtn = np.linalg.norm(rt, axis=1)
-                scale = np.where(rtn > 0, np.maximum(0.0, 1.0 - mat.friction * dvn / np.maximum(rtn, 1e-30)), 1.0)
-                v_new[a] = v_new[a] - (1.0 - scale)[:, None] * rt
-            x_new = x + h * v_new
-            pin = (1 - a1) * t_now + a1 * t_next
-            x_new[~free] = pin[~free]
-            v_new[~free] = (pin[~free] - x[~free]) / h
-            x, v = x_new, v_new
-        out = ClothState(x, v)
-        self.report = StepReport(substeps=n)
-        out.check(f"stepper '{self.name}': result for '{model.name}'")
-        return out
+        cset = self._cset
+        if cset is None or k % self.query_every == 0:
+            cset = contacts.contacts(x, sub.body0, sub.body1, s, free, grow=k == 0)  # grow once a frame
+            self._frame_motion = cset.motion
+        else:
+            cset.point = cset.point + self._frame_motion  # planes ride with the body
+        self._cset = cset
+        frame_motion = self._frame_motion
+        K.set_inputs(StepInputs(x - v * h, np.zeros_like(x), h, frame.target_next, cset, s.kappa, s.eps, s.eps_u,
+                                mat.damping, 0.0), inertia=False, friction=False)
+        K.set_x(x)
+        K.update_gradient(free_only=True)
+        f = -K.grad.to_numpy().astype(np.float64)
+        v_new = v + h * f / m
+        if mat.friction > 0 and cset.active.any():
+            a = cset.active
+            nrm = cset.normal[a]
+            gap = np.einsum("ij,ij->i", x[a] - cset.point[a], nrm)
+            dvn = h * 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2 / m[a, 0]
+            vb = frame_motion[a] / h
+            rel = v_new[a] - vb
+            rt = rel - np.einsum("ij,ij->i", rel, nrm)[:, None] * nrm
+            rtn = np.linalg.norm(rt, axis=1)
+            scale = np.where(rtn > 0, np.maximum(0.0, 1.0 - mat.friction * dvn / np.maximum(rtn, 1e-30)), 1.0)
+            v_new[a] = v_new[a] - (1.0 - scale)[:, None] * rt
+        x_new = x + h * v_new
+        pin = sub.pin
+        x_new[~free] = pin[~free]
+        v_new[~free] = (pin[~free] - x[~free]) / h
+        return x_new, v_new

@@ -20,7 +20,7 @@ reference the Taichi kernels in :mod:`pica_ti.kernels.energy` are held to).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch

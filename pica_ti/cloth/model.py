@@ -1,19 +1,22 @@
-"""The cloth model (static data), its state (what changes per step) and the stepper interface.
+"""The cloth model (static data), its state (what changes per step) and the body at one instant.
 
-A stepper obeys ``step(model, state, body_now, body_next, dt) -> state``; the comparison
-runner, the tests and the animation code never care which stepper runs.
+Steppers (:mod:`pica_ti.cloth.stepper`) map ``(model, state, body_now, body_next, dt)`` to
+the next state.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from pica_ti.body.rig import linear_blend_skinning
 from pica_ti.errors import PicaError
-from pica_ti.cloth.garment import Garment, Material
+from pica_ti.cloth.material import Material
 from pica_ti.mesh import ops as mesh_ops
+
+if TYPE_CHECKING:
+    from pica_ti.cloth.garment import Garment
 
 
 def hinges_of(faces: np.ndarray) -> np.ndarray:
@@ -120,7 +123,7 @@ class ClothModel:
             skin_weights = np.zeros((n, 1), np.float32)
         return ClothModel(name, rest, faces, edges, rl, edge_area / rl ** 2, shear, sl,
                           (A1 + A2) / (2 * sl ** 2), hinges, dihedral_angles(rest, hinges),
-                          3 * he ** 2 / (A1 + A2), m, pinned, np.asarray(skin_weights, np.float32),
+                          3 * he ** 2 / (A1 + A2), m, pinned, np.asarray(skin_weights, np.float64),
                           material or Material())
 
     @property
@@ -133,9 +136,7 @@ class ClothModel:
 
     def skinned(self, transforms: torch.Tensor) -> np.ndarray:
         """Cloth positions (N,3) that skinning alone gives for body transforms (J,4,4)."""
-        W = self.skin_weights.astype(np.float64) if self.skin_weights.dtype != np.float64 else self.skin_weights
-        self.skin_weights = W  # keep float64 once converted: this runs every step
-        A = (W @ transforms[:, :3, :].double().reshape(len(transforms), 12).numpy()).reshape(-1, 3, 4)
+        A = (self.skin_weights @ transforms[:, :3, :].double().reshape(len(transforms), 12).numpy()).reshape(-1, 3, 4)
         return np.einsum("nab,nb->na", A[:, :, :3], self.rest) + A[:, :, 3]
 
 
@@ -161,51 +162,3 @@ class BodyFrame:
     vertices: np.ndarray
     faces: np.ndarray
     transforms: torch.Tensor
-
-
-class Stepper:
-    """Advances one garment by one time step; subclasses implement :meth:`step`."""
-
-    name = "base"
-
-    def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
-             dt: float) -> ClothState:
-        raise NotImplementedError
-
-
-class SkinnedStepper(Stepper):
-    """No physics: the cloth follows the body by linear blend skinning (LBS-only baseline)."""
-
-    name = "skinned"
-
-    def __init__(self, substeps=1):
-        pass
-
-    def step(self, model, state, body_now, body_next, dt):
-        if not (dt > 0 and np.isfinite(dt)):
-            raise PicaError(f"stepper 'skinned': dt must be a positive finite number of seconds, got {dt!r}")
-        x = model.skinned(body_next.transforms)
-        return ClothState(x, (x - state.x) / dt)
-
-
-#: stepper name -> class, or "module:Class" imported on first use (keeps Taichi out of
-#: programs that only skin)
-STEPPERS = {
-    "skinned": SkinnedStepper,
-    "classical": "pica_ti.cloth.classical:ImplicitEulerStepper",
-    "explicit": "pica_ti.cloth.classical:SymplecticEulerStepper",
-    "neural": "pica_ti.nn.stepper:NeuralStepper",
-}
-
-
-def make_stepper(name: str, **options) -> Stepper:
-    """The stepper registered as ``name``; PicaError listing the known ones otherwise."""
-    if name not in STEPPERS:
-        raise PicaError(f"unknown stepper {name!r} (expected one of {', '.join(sorted(STEPPERS))})")
-    cls = STEPPERS[name]
-    if isinstance(cls, str):
-        import importlib
-
-        mod, attr = cls.split(":")
-        cls = getattr(importlib.import_module(mod), attr)
-    return cls(**options)

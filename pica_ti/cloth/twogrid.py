@@ -119,7 +119,7 @@ class _GalerkinPlan:
         self._out = ti.ndarray(runtime.real(), shape=max(self.n_values, 1))
 
     def assemble(self, K) -> np.ndarray:
-        """P^T H P (3C, 3C) from the Hessian blocks the kernels hold (after ``K._hessian()``)."""
+        """P^T H P (3C, 3C) from the Hessian blocks the kernels hold (after ``K.update_hessian()``)."""
         K.k["galerkin_values"](len(self.spr), len(self.hin), len(self.free), self._spr, self._hin, self._free,
                                K.Hs, K.hg, K.hc, K.D, self._out)
         values = self._out.to_numpy()[: self.n_values].astype(np.float64)
@@ -139,10 +139,10 @@ def _ndarray(dtype, data: np.ndarray):
 
 def _plan(K, model, labels: np.ndarray, C: int) -> _GalerkinPlan:
     """The plan for (model, labels), kept on the garment's kernels K (one clustering each)."""
-    cached = getattr(K, "_galerkin_plan", None)
+    cached = K.galerkin_plan
     if cached is None or cached[0] != (id(model), C) or not np.array_equal(cached[1], labels):
         cached = ((id(model), C), labels.copy(), _GalerkinPlan(model, labels, C))
-        K._galerkin_plan = cached
+        K.galerkin_plan = cached
     return cached[2]
 
 
@@ -164,7 +164,7 @@ def _coarse_steps(K, model, x: np.ndarray, labels: np.ndarray, iterations: int) 
     moving = labels >= 0
     for _ in range(iterations):
         g = K.gradient(x, free_only=True)
-        K._hessian()
+        K.update_hessian()
         gc = np.stack([np.bincount(labels[moving], g[moving, k], C) for k in range(3)], 1).ravel()
         Hc = _plan(K, model, labels, C).assemble(K)
         Hc = 0.5 * (Hc + Hc.T)
@@ -229,8 +229,8 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
     x_in = K.get_x()  # x as the kernels hold it
     E0 = K.energy()
     for _ in range(steps):
-        K._gradient(1)
-        slope = K._jacobi_dir()
+        K.update_gradient(True)
+        slope = K.update_jacobi_dir()
         if not (np.isfinite(slope) and slope < 0):
             break
         K.save_x0()

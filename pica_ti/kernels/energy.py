@@ -503,6 +503,8 @@ class ClothKernels:
         self.np_real = cfg.numpy_dtype
         real = runtime.real()
         self.model = model
+        #: the cluster-space Galerkin plan of this garment, kept here by pica_ti.cloth.twogrid
+        self.galerkin_plan = None
         N = model.num_vertices
         E, S, H = len(model.edges), len(model.shear), len(model.hinges)
         self.N, self.NS, self.H = N, E + S, H
@@ -594,7 +596,8 @@ class ClothKernels:
         """Total potential, J."""
         return float(self.energy_terms(x).sum())
 
-    def _gradient(self, free_only: int) -> None:
+    def update_gradient(self, free_only: bool = True) -> None:
+        """dE/dx at the current x into ``self.grad`` (pinned rows zero with ``free_only``)."""
         self.k["gradient"](self.NS, self.H, self.N, int(free_only), self.par, self.spr, self.spr_L, self.spr_k,
                            self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass, self.pinned, self.vptr,
                            self.vslot, self.slot_v, self.x, self.xt, self.xtil, self.cp, self.cn, self.cw,
@@ -604,17 +607,19 @@ class ClothKernels:
         """dE/dx (N,3) at ``x``; with ``free_only`` the pinned rows are zero."""
         if x is not None:
             self.set_x(x)
-        self._gradient(int(free_only))
+        self.update_gradient(free_only)
         return self.grad.to_numpy().astype(np.float64)
 
-    def _hessian(self) -> None:
+    def update_hessian(self) -> None:
+        """The PSD Hessian approximation at the current x into the Hessian buffers (``Hs``,
+        ``hg``, ``hc``, ``D``) and its block-Jacobi inverse into ``Pinv``."""
         self.k["hessian"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k, self.spr_kind,
                           self.hin, self.hin_k, self.mass, self.pinned, self.vptr, self.vslot, self.slot_m, self.Hs,
                           self.hg, self.hc, self.D, self.Pinv, self.x, self.xt, self.cp, self.cn, self.cw,
                           self.cact, self.clam)
 
-    def _jacobi_dir(self) -> float:
-        """dx = -Pinv grad at the current x (after ``_gradient``) into ``self.dx``, from the
+    def update_jacobi_dir(self) -> float:
+        """dx = -Pinv grad at the current x (after ``update_gradient``) into ``self.dx``, from the
         diagonal blocks alone; returns grad . dx."""
         self.k["jacobi_dir"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k, self.spr_kind,
                              self.hin, self.hin_k, self.mass, self.pinned, self.vptr, self.vslot, self.slot_m, self.x,
@@ -625,15 +630,16 @@ class ClothKernels:
         """One block-Jacobi preconditioned gradient step ``-P^-1 dE/dx`` (N,3) m at x (the
         classical solver's preconditioner: 3x3 diagonal Hessian blocks); pinned rows are zero.
         Leaves the free-only gradient in ``self.grad`` and the step in ``self.dx``; it does not
-        refresh the Hessian buffers (``Hs``, ``hg``, ``hc``, ``D``, ``Pinv``): call ``_hessian``
+        refresh the Hessian buffers (``Hs``, ``hg``, ``hc``, ``D``, ``Pinv``): call ``update_hessian``
         before ``pcg``, ``direct`` or a matrix-free product."""
         if x is not None:
             self.set_x(x)
-        self._gradient(1)
-        self._jacobi_dir()
+        self.update_gradient(True)
+        self.update_jacobi_dir()
         return self.dx.to_numpy().astype(np.float64)
 
-    def _matvec(self, p, y) -> float:
+    def apply_hessian(self, p, y) -> float:
+        """y = H p on the kernels' buffers (after ``update_hessian``); returns p . H p."""
         self.k["matvec"](self.NS, self.H, self.N, self.spr, self.Hs, self.hin, self.hg, self.hc, self.pinned,
                          self.vptr, self.vslot, self.slot_v, self.D, p, y)
         return float(self.k["red"][0][None])
@@ -642,9 +648,9 @@ class ClothKernels:
         """H(x) p (N,3) with the PSD Hessian approximation; pinned rows of the result are zero."""
         if x is not None:
             self.set_x(x)
-        self._hessian()
+        self.update_hessian()
         self.p.from_numpy(self._vec(p))
-        self._matvec(self.p, self.Ap)
+        self.apply_hessian(self.p, self.Ap)
         return self.Ap.to_numpy().astype(np.float64)
 
     def pcg(self, max_iter: int, rel_tol: float) -> int:

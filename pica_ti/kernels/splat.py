@@ -1,6 +1,6 @@
 """Taichi tile rasteriser for 3D Gaussian splatting: forward and handwritten backward.
 
-Pipeline (see /work/shared/research/splatting.md):
+Pipeline (after 3D Gaussian splatting, Kerbl et al. 2023, and gsplat's per-stage structure):
 
 1. :func:`project` (parallel over camera x Gaussian): camera-space mean, EWA covariance
    ``J W Sigma W^T J^T + 0.3 I`` with the x/z, y/z entries of J clamped to 15 % of the image

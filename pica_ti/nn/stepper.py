@@ -27,7 +27,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, Stepper
+from pica_ti.cloth.contacts import ContactSettings
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
+from pica_ti.cloth.stepper import FrameMotion, GarmentCache, Stepper, Substep, check_substeps
 from pica_ti.cloth.energy import StepInputs, material_params
 from pica_ti.errors import PicaError
 from pica_ti.kernels.strain import StrainLimiter
@@ -55,18 +57,17 @@ class StepProblem:
     inputs: StepInputs  # energy inputs (contacts tracked from x_t; friction lam not yet set)
 
 
-class GarmentCache:
+class NeuralGarment:
     """What the neural stepper keeps per garment: graph, rest edges, Taichi energy kernels
-    (for the force feature and training loss) and the body collider of its proxy faces."""
+    (for the force feature and training loss) and the body contact tracker of its proxy faces
+    (the same kernels and tracker the classical steppers cache)."""
 
     def __init__(self, model: ClothModel, body: BodyFrame, levels: int):
-        from pica_ti.kernels.energy import ClothKernels
-        from pica_ti.cloth.classical import _BodyContacts
+        from pica_ti.cloth.classical import garment_solver_data
 
         self.graph = build_graph(model.faces, model.num_vertices, max_levels=levels, name=f"garment '{model.name}'")
         self.static = F.StaticEdges.of(self.graph, model.rest)
-        self.kernels = ClothKernels(model)
-        self.contacts = _BodyContacts(model, body.faces, len(body.vertices))
+        self.kernels, self.contacts = garment_solver_data(model, body)
         self.params = material_params(model)
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
@@ -93,7 +94,7 @@ class GarmentCache:
         return self._aggregators
 
 
-def step_problem(model: ClothModel, cache: GarmentCache, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
+def step_problem(model: ClothModel, cache: NeuralGarment, x_t: np.ndarray, v_t: np.ndarray, b0: np.ndarray,
                  b1: np.ndarray, skin0: np.ndarray, pin: np.ndarray, dt: float, contact,
                  features: bool = True) -> StepProblem:
     """Features and energy inputs of one step from x_t, v_t (N,3) (m, m/s), body vertices
@@ -191,13 +192,12 @@ class NeuralStepper(Stepper):
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
                  refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1,
                  smooth: int = 3, sweeps: int = 2, use_network: bool = True):
-        from pica_ti.cloth.classical import ContactSettings, ImplicitEulerStepper
+        from pica_ti.cloth.classical import ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
         self.dt_train = float(meta.get("dt", 1.0 / 30.0))
         self.contact = ContactSettings(**meta.get("contact", {}))
-        if substeps != "auto" and (isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1):
-            raise PicaError(f"stepper 'neural': substeps must be an integer >= 1 or 'auto', got {substeps!r}")
+        check_substeps(self.name, substeps)
         self.substeps = substeps
         self.project = project_collisions
         if strain_limit is not None and not (isinstance(strain_limit, (int, float)) and strain_limit > 1.0):
@@ -212,7 +212,7 @@ class NeuralStepper(Stepper):
         self.use_network = use_network
         if threads is not None:
             torch.set_num_threads(threads)
-        self._cache: dict[int, GarmentCache] = {}
+        self._cache = GarmentCache(self._build_garment)
         self._warned: set = set()
         if isinstance(refine, bool) or not isinstance(refine, int) or refine < 0:
             raise PicaError(f"stepper 'neural': refine must be an integer >= 0, got {refine!r}")
@@ -221,18 +221,20 @@ class NeuralStepper(Stepper):
             self.refiner = ImplicitEulerStepper(newton_iters=refine, cg_iters=refine_cg, contact_passes=1,
                                                 substeps=1, contact=self.contact)
 
-    def cache_for(self, model: ClothModel, body: BodyFrame) -> GarmentCache:
-        """The per-garment cache (built on first use; warns once on untrained parameters)."""
-        key = id(model)
-        if key not in self._cache:
-            self._cache[key] = GarmentCache(model, body, self.net.levels)
-            notes = F.out_of_range(self._cache[key].params)
-            if notes:
-                warnings.warn(f"stepper 'neural', garment '{model.name}': " + "; ".join(notes)
-                              + " (the network extrapolates there)", stacklevel=3)
-        return self._cache[key]
+    def cache_for(self, model: ClothModel, body: BodyFrame) -> NeuralGarment:
+        """The garment's data (built on first use; warns once on untrained parameters)."""
+        return self._cache.get(model, body)
 
-    def _substeps(self, dt: float) -> int:
+    def _build_garment(self, model: ClothModel, body: BodyFrame) -> NeuralGarment:
+        data = NeuralGarment(model, body, self.net.levels)
+        notes = F.out_of_range(data.params)
+        if notes:
+            warnings.warn(f"stepper 'neural', garment '{model.name}': " + "; ".join(notes)
+                          + " (the network extrapolates there)", stacklevel=5)
+        return data
+
+    def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
+        dt = frame.dt
         n = max(1, round(dt / self.dt_train)) if self.substeps == "auto" else self.substeps
         h = dt / n
         if abs(h - self.dt_train) > 0.01 * self.dt_train and ("dt", h) not in self._warned:
@@ -241,33 +243,15 @@ class NeuralStepper(Stepper):
                           f"{self.dt_train:.5f} s; expect larger errors", stacklevel=3)
         return n
 
-    def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
-             dt: float) -> ClothState:
-        from pica_ti.cloth.classical import _check_dt
-
-        dt = _check_dt(self.name, dt)
-        state.check(f"stepper '{self.name}': input state of '{model.name}'")
-        cache = self.cache_for(model, body_now)
-        n = self._substeps(dt)
-        h = dt / n
-        target_now = model.skinned(body_now.transforms)
-        target_next = model.skinned(body_next.transforms)
-        x, v = state.x.copy(), state.v.copy()
-        for k in range(n):
-            a0, a1 = k / n, (k + 1) / n
-            b0 = (1 - a0) * body_now.vertices + a0 * body_next.vertices
-            b1 = (1 - a1) * body_now.vertices + a1 * body_next.vertices
-            skin0 = (1 - a0) * target_now + a0 * target_next
-            pin = (1 - a1) * target_now + a1 * target_next
-            x_new = self.predict(model, cache, x, v, b0, b1, skin0, pin, h)
-            if self.refiner is not None:
-                x_new = self.refiner.refine(model, ClothState(x, v), BodyFrame(b0, body_now.faces, body_now.transforms),
-                                            BodyFrame(b1, body_next.faces, body_next.transforms), h, pin, x_new)
-            v = (x_new - x) / h
-            x = x_new
-        out = ClothState(x, v)
-        out.check(f"stepper '{self.name}': result for '{model.name}'")
-        return out
+    def substep(self, model: ClothModel, x: np.ndarray, v: np.ndarray, sub: Substep,
+                frame: FrameMotion) -> tuple[np.ndarray, np.ndarray]:
+        cache = self.cache_for(model, frame.body_now)
+        x_new = self.predict(model, cache, x, v, sub.body0, sub.body1, sub.skin0, sub.pin, sub.h)
+        if self.refiner is not None:
+            now, nxt = frame.body_now, frame.body_next
+            x_new = self.refiner.refine(model, ClothState(x, v), BodyFrame(sub.body0, now.faces, now.transforms),
+                                        BodyFrame(sub.body1, nxt.faces, nxt.transforms), sub.h, sub.pin, x_new)
+        return x_new, (x_new - x) / sub.h
 
     def predict(self, model, cache, x, v, b0, b1, skin0, pin, h) -> np.ndarray:
         """Positions (N,3) after one network step of h seconds."""
@@ -295,7 +279,7 @@ class NeuralStepper(Stepper):
         return x_new
 
 
-def correct(model: ClothModel, cache: GarmentCache, inputs: StepInputs, x: np.ndarray, clusters: int,
+def correct(model: ClothModel, cache: NeuralGarment, inputs: StepInputs, x: np.ndarray, clusters: int,
             iterations: int = 1, smooth: int = 0, sweeps: int = 1,
             friction_from: np.ndarray | None = None) -> np.ndarray:
     """The correction applied to a network answer ``x`` (N,3) m (stepper and trainer share it).

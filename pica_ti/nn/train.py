@@ -30,8 +30,9 @@ import torch
 from tqdm import tqdm
 
 from pica_ti.cloth.model import BodyFrame, ClothModel
+from pica_ti.cloth.stepper import GarmentCache
 from pica_ti.errors import PicaError
-from pica_ti.cloth.garment import Material
+from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
 
 
@@ -125,8 +126,9 @@ def _default_scene(cfg: TrainConfig):
 
 def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Sequence:
     """Simulate one pool sequence with the classical solver (the physics of the scene)."""
+    from pica_ti.sim.metrics import summarise
+    from pica_ti.sim.rollout import prepare, rollout
     from pica_ti.sim.scene import GarmentSpec
-    from pica_ti.sim.rollout import body_motion, body_proxy_faces, run_scene
 
     sc = _default_scene(cfg)
     mat = Material(**spec["material"])
@@ -137,20 +139,20 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
                  "file": None}
     sc.frames = cfg.frames
     sc.stepper = "classical"
-    res = run_scene(sc, frames=cfg.frames, progress=progress)
-    G, _, _ = body_motion(sc.build_body(), sc.build_motion(cfg.frames), cfg.frames)
-    garment = sc.build_garments()[0]
-    model = ClothModel.from_garment(garment)
-    faces = sc.build_body().faces.numpy()
-    model.body_proxy = body_proxy_faces(model, G, res.body, faces)
-    x = res.garments[garment.name]
-    dt = 1.0 / cfg.fps
+    setup = prepare(sc, cfg.frames)
+    model = setup.models[0]
+    roll = rollout(None, setup, progress=progress, desc=f"{sc.name} [classical]")
+    x = roll.x[model.name]
+    dt = setup.dt
     v = np.zeros_like(x)
     v[1:] = (x[1:] - x[:-1]) / dt
-    frames = [BodyFrame(res.body[t], faces, G[t].clone()) for t in range(cfg.frames)]  # clone: a view pickles all of G
+    G = setup.transforms
+    # clone: a view pickles all of G
+    frames = [BodyFrame(setup.body_x[t], setup.body_faces, G[t].clone()) for t in range(cfg.frames)]
     pins = np.stack([model.skinned(G[t]) for t in range(cfg.frames)])
-    spec = dict(spec, vertices=model.num_vertices, stretch_max=res.metrics["stretch_max"],
-                penetration_fraction_max=res.metrics["penetration_fraction_max"])
+    health = summarise(roll.per_frame[model.name])
+    spec = dict(spec, vertices=model.num_vertices, stretch_max=health["stretch_max"],
+                penetration_fraction_max=health["penetration_fraction_max"])
     return Sequence(model, frames, x, v, pins, spec)
 
 
@@ -186,6 +188,17 @@ def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
     return [spec(cfg.motions) for _ in range(cfg.sequences)], [spec(cfg.val_motions, True) for _ in range(cfg.val_sequences)]
 
 
+def _load_sequence(path: Path) -> "Sequence | None":
+    """A cached pool sequence, or None when the file cannot be read (a truncated write, or a
+    pickle of an older package layout): the caller simulates it again."""
+    try:
+        with open(path, "rb") as fh:
+            seq = pickle.load(fh)
+    except Exception:  # noqa: BLE001 - any unreadable cache is rebuilt
+        return None
+    return seq if isinstance(seq, Sequence) else None
+
+
 def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple[list, list]:
     """All pool sequences, simulated once and cached as pickles in ``pool_dir`` (a rerun or
     resumed run reuses them; each file is written atomically)."""
@@ -198,9 +211,8 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple
         path = pool_dir / key
         seq = None
         if path.is_file():
-            with open(path, "rb") as fh:
-                seq = pickle.load(fh)
-            if seq.spec.get("material") != s["material"] or seq.spec.get("params", {}) != s.get("params", {}):
+            seq = _load_sequence(path)
+            if seq is not None and seq.spec.get("material") != s["material"] or seq.spec.get("params", {}) != s.get("params", {}):
                 seq = None
         if seq is None:
             seq = make_sequence(s, cfg)
@@ -216,7 +228,7 @@ class Trainer:
     """Owns the network, optimiser, pool and per-garment caches of one training run."""
 
     def __init__(self, cfg: TrainConfig, train_pool: list, val_pool: list):
-        from pica_ti.cloth.classical import ContactSettings
+        from pica_ti.cloth.contacts import ContactSettings
         from pica_ti.nn.gnn import ClothGNN
 
         self.cfg = cfg
@@ -238,18 +250,16 @@ class Trainer:
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.contact = ContactSettings()
         self.dt = 1.0 / cfg.fps
-        self.caches = {}
+        from pica_ti.nn.stepper import NeuralGarment
+
+        self.caches = GarmentCache(lambda model, body: NeuralGarment(model, body, self.cfg.levels))
         self.it = 0
         self.log: list[dict] = []
         self.seconds = 0.0
 
     def cache(self, seq: Sequence):
-        from pica_ti.nn.stepper import GarmentCache
-
-        key = id(seq)
-        if key not in self.caches:
-            self.caches[key] = GarmentCache(seq.model, seq.frames[0], self.cfg.levels)
-        return self.caches[key]
+        """The sequence's garment data (one per sequence model, built on first use)."""
+        return self.caches.get(seq.model, seq.frames[0])
 
     def collision_weight(self, it: int) -> float:
         a, b = self.cfg.collision_ramp

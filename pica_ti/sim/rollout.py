@@ -1,15 +1,26 @@
-"""Run a scene: body by skinning, each garment by the chosen stepper, metrics per frame."""
+"""The rollout seam: ``prepare(scene, frames) -> Setup`` builds what a scene contains (body
+frames, cloth models, collision proxies only for simulated cloth, initial states, dt), and
+``rollout(stepper, setup)`` steps every garment through the frames with per-frame health
+metrics, checkpoints and an ``on_frame`` hook. :func:`run_scene` (tools/simulate.py), the
+comparison runner, the cloth benchmark and the GNN's training pool all stand on these two.
+"""
 from __future__ import annotations
 
+import hashlib
+import json
+import pickle
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState, make_stepper
+from pica_ti.cloth.contacts import body_proxy_faces
+from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
+from pica_ti.cloth.stepper import SkinnedStepper, Stepper, make_stepper
 from pica_ti.errors import PicaError
 from pica_ti.io import atomic_write_json, write_frame_meshes, write_xdmf_sequence
 from pica_ti.sim.metrics import frame_metrics, summarise, worst
@@ -28,23 +39,197 @@ class SimulationResult:
     metrics: dict = field(default_factory=dict)
 
 
+@dataclass
+class Setup:
+    """What one scene contains over ``len(frames)`` frames, built once by :func:`prepare`.
+
+    transforms (T,J,4,4) body skinning transforms; body_x (T,V,3) m body vertices;
+    body_faces (F,3); frames: the T BodyFrames; models: one ClothModel per garment (a
+    collision proxy only on simulated ones); steppers: per garment the stepper name it runs;
+    initial: per garment the ClothState at frame 0; dt s; substeps: the scene's setting."""
+
+    name: str
+    dt: float
+    transforms: torch.Tensor
+    body_x: np.ndarray
+    body_faces: np.ndarray
+    frames: list
+    models: list
+    steppers: list
+    initial: list
+    substeps: int | str = "auto"
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.frames)
+
+
+@dataclass
+class Rollout:
+    """Positions ``x`` and velocities ``v`` per garment name, (T,N,3) m and m/s; per garment the
+    per-frame metrics; ``step_times`` s of stepping per frame (frames 1..T-1)."""
+
+    x: dict
+    v: dict
+    per_frame: dict
+    step_times: list
+
+    def state(self, name: str, t: int) -> ClothState:
+        """Garment ``name``'s state at frame t (copies)."""
+        return ClothState(self.x[name][t].copy(), self.v[name][t].copy())
+
+
+def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None) -> Setup:
+    """Build ``scene`` for ``frames`` frames (default: the scene's). ``stepper`` (a name)
+    overrides every garment's own; otherwise a garment runs its ``stepper`` key or the scene's.
+    Only what the scene contains is built: no garments means no cloth; a garment that LBS
+    serves gets no collision proxy and starts at its skinned position; simulated cloth that
+    starts inside the body or within its clearance is pushed out first (a motion need not
+    start at the rest pose the garment was fitted to)."""
+    n = frames or scene.frames
+    if n < 1:
+        raise PicaError(f"frames must be >= 1, got {n}")
+    body = scene.build_body()
+    motion = scene.build_motion(n)
+    garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
+    G, body_x, faces = body_motion(body, motion, n)
+    models = [ClothModel.from_garment(g) for g in garments]
+    names = [stepper or spec.stepper or scene.stepper for spec in scene.garments]
+    initial = []
+    query = None
+    for m, name in zip(models, names):
+        x0 = m.skinned(G[0])
+        if name != "skinned":  # a collision proxy only for simulated cloth, only where it can reach
+            m.body_proxy = body_proxy_faces(m, G, body_x, faces)
+            x0, query = pushed_out(m, x0, body_x[0], faces, query)
+        initial.append(ClothState(x0, np.zeros_like(x0)))
+    return Setup(scene.name, 1.0 / scene.fps, G, body_x, faces, [BodyFrame(body_x[t], faces, G[t]) for t in range(n)],
+                 models, names, initial, scene.substeps)
+
+
+def pushed_out(model: ClothModel, x0: np.ndarray, body_x: np.ndarray, faces: np.ndarray, query=None):
+    """x0 (N,3) with free vertices inside the body or nearer than the garment clearance moved
+    out (pins stay), and the body query used (reused when given)."""
+    from pica_ti.cloth.garment import MIN_CLEARANCE, push_out_of_body
+    from pica_ti.mesh.query import TriangleMeshQuery
+
+    query = query or TriangleMeshQuery(body_x, faces)
+    moved = push_out_of_body(x0, query, MIN_CLEARANCE)
+    return np.where(model.pinned[:, None], x0, moved), query
+
+
+def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = None, progress: bool = False,
+            checkpoint: str | Path | None = None, checkpoint_every: int = 10, key: str = "",
+            desc: str | None = None) -> Rollout:
+    """Step every garment of ``setup`` through its frames.
+
+    stepper: one configured Stepper for every garment, or None: each garment's registered
+    stepper by name (one instance per name, with the scene's substeps). A skinned stepper
+    given for a garment the setup simulates starts it at its skinned position.
+    on_frame(t, states): called after frame t (0 included) with the list of ClothStates.
+    checkpoint: a file; the state is saved every ``checkpoint_every`` frames and on an
+    interrupt (frames that every garment finished), and a checkpoint with the same ``key`` is
+    resumed from. The caller removes it when done."""
+    n = setup.num_frames
+    models = setup.models
+    if stepper is None:
+        steppers = {}
+        for name in setup.steppers:
+            if name not in steppers:
+                steppers[name] = make_stepper(name, substeps=setup.substeps)
+        per_garment = [steppers[name] for name in setup.steppers]
+    else:
+        per_garment = [stepper] * len(models)
+    states = []
+    for m, st, s0 in zip(models, per_garment, setup.initial):
+        if isinstance(st, SkinnedStepper):
+            x0 = m.skinned(setup.transforms[0])
+            s0 = ClothState(x0, np.zeros_like(x0))
+        states.append(ClothState(s0.x.copy(), s0.v.copy()))
+    dt = setup.dt
+    traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}
+    vel = {m.name: [s.v.copy()] for m, s in zip(models, states)}
+    per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, setup.body_x[0], setup.body_faces)]
+                 for m, s in zip(models, states)}
+    step_times: list = []
+    start = 1
+    ckpt = Path(checkpoint) if checkpoint else None
+    if ckpt is not None and ckpt.is_file():
+        with open(ckpt, "rb") as fh:
+            saved = pickle.load(fh)
+        if saved.get("key") == key and "vel" in saved:
+            states = [ClothState(x, v) for x, v in zip(saved["x"], saved["v"])]
+            traj, per_frame, step_times = saved["traj"], json.loads(saved["per_frame"]), saved["step_times"]
+            vel = saved["vel"]
+            start = saved["t"] + 1
+    if on_frame is not None and start == 1:
+        on_frame(0, states)
+    bar = tqdm(range(start, n), desc=desc or setup.name, unit="frame", disable=not progress or n < 2,
+               initial=start - 1, total=n - 1)
+    run = _Run(setup, per_garment, states, traj, vel, per_frame, step_times)
+    t = None
+    try:
+        for t in bar:
+            frame_start = list(states)
+            run.frame(t)
+            if on_frame is not None:
+                on_frame(t, states)
+            if ckpt is not None and t % checkpoint_every == 0:
+                run.save(ckpt, key, t)
+    except KeyboardInterrupt:
+        if ckpt is not None and t is not None:
+            # an interrupt mid-frame: keep frames 0..t-1, which every garment finished
+            states[:] = frame_start
+            run.truncate(t)
+            run.save(ckpt, key, t - 1)
+        raise
+    return Rollout({m.name: np.stack(traj[m.name]) for m in models}, {m.name: np.stack(vel[m.name]) for m in models},
+                   per_frame, step_times)
+
+
+class _Run:
+    """The changing part of one rollout: states, trajectories, metrics, step times."""
+
+    def __init__(self, setup, steppers, states, traj, vel, per_frame, step_times):
+        self.setup, self.steppers, self.states = setup, steppers, states
+        self.traj, self.vel, self.per_frame, self.step_times = traj, vel, per_frame, step_times
+
+    def frame(self, t: int) -> None:
+        """Advance every garment from frame t-1 to t; time the stepping only."""
+        s = self.setup
+        spent = 0.0
+        for i, m in enumerate(s.models):
+            t0 = time.perf_counter()
+            new = self.steppers[i].step(m, self.states[i], s.frames[t - 1], s.frames[t], s.dt)
+            spent += time.perf_counter() - t0
+            self.per_frame[m.name].append(frame_metrics(self.states[i].x, new.x, s.dt, m.edges, m.rest_lengths,
+                                                        s.body_x[t], s.body_faces))
+            self.states[i] = new
+            self.traj[m.name].append(new.x.copy())
+            self.vel[m.name].append(new.v.copy())
+        self.step_times.append(spent)
+
+    def truncate(self, t: int) -> None:
+        """Drop frame t onwards."""
+        for name in self.traj:
+            del self.traj[name][t:]
+            del self.vel[name][t:]
+            del self.per_frame[name][t:]
+        del self.step_times[t - 1:]
+
+    def save(self, path: Path, key: str, t: int) -> None:
+        """Everything computed up to frame t, atomically (temp file then rename)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as fh:
+            pickle.dump({"key": key, "t": t, "x": [s.x for s in self.states], "v": [s.v for s in self.states],
+                         "traj": self.traj, "vel": self.vel, "per_frame": json.dumps(self.per_frame),
+                         "step_times": self.step_times}, fh)
+        tmp.replace(path)
+
+
 def _scene_key(scene: Scene, stepper: str, n: int) -> str:
-    import hashlib
-
     return hashlib.sha256(Path(scene.file).read_bytes() + f"|{stepper}|{n}".encode()).hexdigest()
-
-
-def _save_checkpoint(path: Path, key: str, t: int, states, traj, per_frame, step_times) -> None:
-    """Everything computed up to frame t, atomically (temp file then rename)."""
-    import json
-    import pickle
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        pickle.dump({"key": key, "t": t, "x": [s.x for s in states], "v": [s.v for s in states],
-                     "traj": traj, "per_frame": json.dumps(per_frame), "step_times": step_times}, fh)
-    tmp.replace(path)
 
 
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
@@ -57,103 +242,27 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     and on an interrupt, and a matching checkpoint (same scene file, stepper and frame
     count) is resumed from; it is removed when the run completes."""
     stepper_name = stepper_obj.name if stepper_obj is not None else (stepper or scene.stepper)
-    steppers = {} if stepper_obj is None else {stepper_name: stepper_obj}
     n = frames or scene.frames
-    if n < 1:
-        raise PicaError(f"frames must be >= 1, got {n}")
-    body = scene.build_body()
-    motion = scene.build_motion(n)
-    garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
-    dt = 1.0 / scene.fps
-    G, body_x, faces = body_motion(body, motion, n)
-    frames_b = [BodyFrame(body_x[t], faces, G[t]) for t in range(n)]
-    models = [ClothModel.from_garment(g) for g in garments]
-    # a garment may name its own stepper (a tight shirt that LBS serves needs no simulation)
-    names = [stepper_name if stepper_obj is not None else (spec.stepper or stepper_name) for spec in scene.garments]
-    for m, name in zip(models, names):
-        if name not in steppers:
-            steppers[name] = make_stepper(name, substeps=scene.substeps)
-        if name != "skinned":  # a collision proxy only for simulated cloth, only where it can reach
-            m.body_proxy = body_proxy_faces(m, G, body_x, faces)
-    states = []
-    q0 = None
-    for m, name in zip(models, names):
-        x0 = m.skinned(G[0])
-        if name != "skinned":
-            # cloth that starts inside the body or within eps of it is pushed out first (a
-            # motion file need not start at the rest pose the garment was fitted to)
-            from pica_ti.cloth.garment import MIN_CLEARANCE, push_out_of_body
-            from pica_ti.mesh.query import TriangleMeshQuery
-
-            q0 = q0 or TriangleMeshQuery(body_x[0], faces)
-            moved = push_out_of_body(x0, q0, MIN_CLEARANCE)
-            x0 = np.where(m.pinned[:, None], x0, moved)
-        states.append(ClothState(x0, np.zeros_like(x0)))
-    traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}
-    per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, body_x[0], faces)]
-                 for m, s in zip(models, states)}
-    step_times = []
-    start = 1
+    override = None
+    if stepper_obj is not None:
+        override = "skinned" if isinstance(stepper_obj, SkinnedStepper) else stepper_name
+    elif stepper is not None:
+        override = stepper
+    setup = prepare(scene, n, override)
+    key = _scene_key(scene, stepper_name, setup.num_frames) if checkpoint else ""
+    roll = rollout(stepper_obj, setup, progress=progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                   key=key, desc=f"{scene.name} [{stepper_name}]")
     ckpt = Path(checkpoint) if checkpoint else None
-    key = _scene_key(scene, stepper_name, n) if ckpt else ""
-    if ckpt is not None and ckpt.is_file():
-        import json
-        import pickle
-
-        with open(ckpt, "rb") as fh:
-            saved = pickle.load(fh)
-        if saved.get("key") == key:
-            states = [ClothState(x, v) for x, v in zip(saved["x"], saved["v"])]
-            traj, per_frame, step_times = saved["traj"], json.loads(saved["per_frame"]), saved["step_times"]
-            start = saved["t"] + 1
-    bar = tqdm(range(start, n), desc=f"{scene.name} [{stepper_name}]", unit="frame",
-               disable=not progress or n < 2, initial=start - 1, total=n - 1)
-    _loop(bar, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times,
-          ckpt, key, checkpoint_every)
     if ckpt is not None and ckpt.exists():
         ckpt.unlink()
-    summary = _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_x.shape[1])
-    res = SimulationResult(np.arange(n) / scene.fps, body_x, faces,
-                           {m.name: np.stack(traj[m.name]) for m in models},
-                           {m.name: m.faces for m in models}, summary)
-    return res
+    summary = summarise_rollout(scene, stepper_name, setup, roll)
+    return SimulationResult(np.arange(setup.num_frames) / scene.fps, setup.body_x, setup.body_faces, roll.x,
+                            {m.name: m.faces for m in setup.models}, summary)
 
 
-def _loop(bar, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times,
-          ckpt, key, every):
-    t = None
-    try:
-        for t in bar:
-            frame_start = list(states)
-            _frame(t, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times)
-            if ckpt is not None and t % every == 0:
-                _save_checkpoint(ckpt, key, t, states, traj, per_frame, step_times)
-    except KeyboardInterrupt:
-        if ckpt is not None and t is not None:
-            # an interrupt mid-frame: keep frames 0..t-1, which every garment finished
-            states[:] = frame_start
-            for name in traj:
-                del traj[name][t:]
-                del per_frame[name][t:]
-            del step_times[t - 1:]
-            _save_checkpoint(ckpt, key, t - 1, states, traj, per_frame, step_times)
-        raise
-
-
-def _frame(t, models, steppers, names, states, frames_b, dt, per_frame, traj, body_x, faces, step_times):
-    """Advance every garment from frame t-1 to t; time the stepping only."""
-    spent = 0.0
-    for i, m in enumerate(models):
-        t0 = time.perf_counter()
-        new = steppers[names[i]].step(m, states[i], frames_b[t - 1], frames_b[t], dt)
-        spent += time.perf_counter() - t0
-        per_frame[m.name].append(frame_metrics(states[i].x, new.x, dt, m.edges, m.rest_lengths, body_x[t], faces))
-        states[i] = new
-        traj[m.name].append(new.x.copy())
-    step_times.append(spent)
-
-
-def _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_vertices) -> dict:
+def summarise_rollout(scene: Scene, stepper_name: str, setup: Setup, roll: Rollout) -> dict:
+    """The metrics.json summary of a rollout: timing, health maxima, per garment and per frame."""
+    n, step_times, per_frame, models = setup.num_frames, roll.step_times, roll.per_frame, setup.models
     # the first step compiles Taichi kernels (or loads them from the cache): reported apart
     timed = step_times[1:] if len(step_times) > 1 else step_times
     summary = {"scene": scene.name, "frames": n, "stepper": stepper_name, "fps": scene.fps,
@@ -162,14 +271,14 @@ def _summary(scene, stepper_name, n, step_times, per_frame, models, names, body_
     all_frames = [d for name in per_frame for d in per_frame[name]]
     summary.update(summarise(all_frames))
     summary["garments"] = {}
-    for m in models:
+    for m, name in zip(models, setup.steppers):
         s = summarise(per_frame[m.name])
         s.update(vertices=m.num_vertices, faces=int(len(m.faces)), pinned=int(m.pinned.sum()),
-                 stepper=names[models.index(m)],
+                 stepper=name,
                  body_proxy_faces=None if m.body_proxy is None else int(len(m.body_proxy)),
                  per_frame=per_frame[m.name])
         summary["garments"][m.name] = s
-    summary["body_vertices"] = int(body_vertices)
+    summary["body_vertices"] = int(setup.body_x.shape[1])
     # per-frame metrics over all garments (worst garment at each frame)
     summary["per_frame"] = [{"frame": t, **worst([per_frame[name][t] for name in per_frame])}
                             for t in range(n)] if models else []
@@ -187,25 +296,6 @@ def body_motion(body, motion, n: int) -> tuple[torch.Tensor, np.ndarray, np.ndar
         G = body.transforms(rot, tr)
         body_x = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
     return G, body_x, body.faces.numpy()
-
-
-PROXY_MARGIN = 0.15  # m: how far cloth may stray from its skinned position towards the body
-
-
-def body_proxy_faces(model: ClothModel, G: torch.Tensor, body_x: np.ndarray, faces: np.ndarray,
-                     margin: float = PROXY_MARGIN, every: int = 3) -> np.ndarray:
-    """Indices of the body faces the cloth can touch: those with a vertex within ``margin``
-    of the garment's skinned position at any (sampled) frame. The collider only sees these.
-
-    G (T,J,4,4) body transforms, body_x (T,V,3) body vertices, faces (F,3)."""
-    from scipy.spatial import cKDTree
-
-    near = np.zeros(body_x.shape[1], bool)
-    for t in list(range(0, len(body_x), every)) + [len(body_x) - 1]:
-        cloth = model.skinned(G[t])
-        d, _ = cKDTree(cloth).query(body_x[t], distance_upper_bound=margin)
-        near |= np.isfinite(d)
-    return np.nonzero(near[faces].any(1))[0]
 
 
 def write_result(res: SimulationResult, out: str | Path, per_frame_format: str = "none") -> None:

@@ -231,8 +231,9 @@ def _parse_cameras(r: _Reader, file: str) -> dict:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file; a bare name (``default``) means ``scenes/NAME.yaml``."""
     from pica_ti.body.rig import ANNY_TOPOLOGIES
-    from pica_ti.cloth.model import STEPPERS
-    from pica_ti.cloth.garment import TEMPLATES, Material
+    from pica_ti.cloth.garment import TEMPLATES
+    from pica_ti.cloth.material import Material
+    from pica_ti.cloth.stepper import STEPPERS
     from pica_ti.body.motion import MOTION_NAMES
 
     p = Path(path)

@@ -132,3 +132,20 @@ def test_simulate_writes_nothing_on_bad_input(tmp_path):
     assert r.returncode == 2
     assert "garments[0].material.density" in r.stderr and "Traceback" not in r.stderr
     assert not out.exists()
+
+
+def test_shipped_scenes_resolve_by_name_and_by_their_old_checkout_path(tmp_path, monkeypatch):
+    """The shipped scenes are package data; 'default', 'hard/jump_3g' and the old checkout
+    paths 'scenes/...' (the README's commands before the move) all name them, and a file of
+    that path that does exist still wins."""
+    monkeypatch.chdir(tmp_path)
+    for name, expect in (("default", SCENE_DIR / "default.yaml"), ("scenes/default.yaml", SCENE_DIR / "default.yaml"),
+                         ("hard/jump_3g", SCENE_DIR / "hard" / "jump_3g.yaml"),
+                         ("scenes/hard/jump_3g.yaml", SCENE_DIR / "hard" / "jump_3g.yaml")):
+        assert Path(load_scene(name).file) == expect
+    with pytest.raises(SceneError, match="scenes/nope.yaml"):
+        load_scene("scenes/nope.yaml")
+    own = tmp_path / "scenes" / "default.yaml"
+    own.parent.mkdir()
+    own.write_text((SCENE_DIR / "default.yaml").read_text().replace("name: default", "name: mine"))
+    assert load_scene("scenes/default.yaml").name == "mine"

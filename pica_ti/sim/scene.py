@@ -229,7 +229,9 @@ def _parse_cameras(r: _Reader, file: str) -> dict:
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Read and validate a scene file; a bare name (``default``) means ``scenes/NAME.yaml``."""
+    """Read and validate a scene file. A bare name (``default``, ``hard/jump_3g``) means a shipped
+    scene (``pica_ti/scenes/NAME.yaml``), and so does a missing ``scenes/...`` path, the shipped
+    scenes' place in a checkout before they became package data."""
     from pica_ti.body.rig import ANNY_TOPOLOGIES
     from pica_ti.cloth.garment import TEMPLATES
     from pica_ti.cloth.material import Material
@@ -239,6 +241,8 @@ def load_scene(path: str | Path) -> Scene:
     p = Path(path)
     if not p.suffix and not p.exists():
         p = SCENE_DIR / f"{path}.yaml"
+    elif not p.exists() and not p.is_absolute() and p.parts[:1] == ("scenes",) and (SCENE_DIR / Path(*p.parts[1:])).is_file():
+        p = SCENE_DIR / Path(*p.parts[1:])
     file = str(p)
     if not p.is_file():
         raise SceneError(f"scene file {file!r} does not exist")

@@ -35,7 +35,7 @@ def test_initial_avatar_is_the_posed_template(avatar):
     want_cloth = linear_blend_skinning(av.cloth_rest, w0, body.transforms(rot, tr))[0]
     assert (c - want_cloth).norm(dim=1).max() < 2e-3   # metres
     # the clothing layer starts outside the body (the template was pushed out)
-    from pica_ti.kernels.collision import collision_penalty
+    from pica_ti.avatar.penalty import collision_penalty
 
     assert float(collision_penalty(c.detach().double(), b.detach().double(), av.body_faces, eps=0.0)) == 0.0
 

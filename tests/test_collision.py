@@ -10,9 +10,9 @@ import torch  # noqa: E402
 from pica_ti import runtime  # noqa: E402
 from pica_ti.errors import PicaError  # noqa: E402
 from pica_ti.mesh.query import TriangleMeshQuery  # noqa: E402
-from pica_ti.kernels import collision as col_mod  # noqa: E402
-from pica_ti.kernels.collision import (BodyCollider, CollisionPenalty, collision_energy,  # noqa: E402
-                                       collision_penalty)
+from pica_ti.avatar import penalty as penalty_mod  # noqa: E402
+from pica_ti.avatar.penalty import CollisionPenalty, collision_penalty  # noqa: E402
+from pica_ti.kernels.collision import BodyCollider, collision_energy  # noqa: E402
 
 
 def _f64() -> bool:
@@ -488,10 +488,10 @@ def test_collision_penalty_wrapper_caches_and_backprops(cube_case):
     x = torch.tensor(X, dtype=torch.float64, requires_grad=True)
     v = torch.tensor(V, dtype=torch.float64, requires_grad=True)
     E = collision_penalty(x, v, torch.from_numpy(F), eps=eps, kappa=kappa, radius=0.05, mean=True)
-    cached = dict(col_mod._CACHE)
+    cached = dict(penalty_mod.COLLIDER_CACHE)
     E.backward()
     E2 = collision_penalty(x.detach(), v.detach(), F, eps=eps, kappa=kappa, radius=0.05, mean=True)
-    assert dict(col_mod._CACHE) == cached  # same collider reused for the same faces
+    assert dict(penalty_mod.COLLIDER_CACHE) == cached  # same collider reused for the same faces
     assert float(E2) == pytest.approx(float(E.detach()), rel=1e-12)
     _, gap = _cube_reference(V, F, X, eps, kappa)
     axis = np.argmax(np.abs(X), axis=1)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from pica_ti.kernels.collision import collision_penalty
+from pica_ti.avatar.penalty import collision_penalty
 
 from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity,
                             psnr, ssim, ssim_map, uniform_laplacian)

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from pica_ti.avatar.model import Avatar, AvatarConfig, build_avatar
 from pica_ti.errors import PicaError
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
-from pica_ti.kernels.collision import collision_penalty
+from pica_ti.avatar.penalty import collision_penalty
 from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, load_perceptual, mse, normal_consistency,
                                    opacity_sparsity, perceptual, psnr, ssim)
 from pica_ti.avatar.subject import Subject, write_png

@@ -1,7 +1,7 @@
 """Reconstruction losses of PICA Eq. 10-15, torch, differentiable.
 
 Images are (H,W,C) or (H,W) floats in [0,1]; meshes are vertices (V,3) m with faces (F,3).
-The collision term (Eq. 15) is :func:`pica_ti.kernels.collision.collision_penalty`.
+The collision term (Eq. 15) is :func:`pica_ti.avatar.penalty.collision_penalty`.
 """
 from __future__ import annotations
 

@@ -14,8 +14,8 @@ farther than the running best are skipped. This is exact and touches far fewer c
 whole box of the query sphere.
 
 :func:`collision_energy` evaluates the cubic penalty ``kappa * max(eps - (x-p).n, 0)^3`` and
-its gradient in a Taichi kernel; :class:`CollisionPenalty` / :func:`collision_penalty` are the
-differentiable torch form (the training loss of the paper's Eq. 15).
+its gradient in a Taichi kernel; the differentiable torch form (the fitting loss of the
+paper's Eq. 15) is :mod:`pica_ti.avatar.penalty`.
 
 Persistent per-body data live in Taichi ndarrays allocated in ``__init__`` (sized from F and
 V; the cell table and the cell-entry list grow only if a frame needs more). Per-call inputs
@@ -23,10 +23,8 @@ and outputs are numpy arrays passed straight to the kernels (zero-copy on the CP
 so every kernel compiles once per process and precision, not once per collider.
 """
 
-import hashlib
 import math
 import numbers
-from collections import OrderedDict
 
 import numpy as np
 import taichi as ti
@@ -35,7 +33,7 @@ import torch
 from pica_ti import runtime
 from pica_ti.errors import MeshError, PicaError
 
-__all__ = ["BodyCollider", "collision_energy", "CollisionPenalty", "collision_penalty"]
+__all__ = ["BodyCollider", "collision_energy", "checked_points", "checked_scalar", "to_numpy_array"]
 
 _ND = ti.types.ndarray()
 _SCAN_BLOCK = 1024  # cells per block of the prefix sum
@@ -408,7 +406,7 @@ def _k_energy(x: _ND, p: _ND, n: _ND, active: _ND, eps: float, kappa: float, e: 
 # ----------------------------------------------------------------------------------------
 # input checking
 # ----------------------------------------------------------------------------------------
-def _to_numpy(name: str, a) -> np.ndarray:
+def to_numpy_array(name: str, a) -> np.ndarray:
     if isinstance(a, torch.Tensor):
         t = a.detach()
         if t.dtype in (torch.bfloat16,):
@@ -422,10 +420,10 @@ def _to_numpy(name: str, a) -> np.ndarray:
         raise PicaError(f"{name}: expected a numpy array or torch tensor, got {type(a).__name__}") from exc
 
 
-def _coords(name: str, a, rows: int | None = None, finite: bool = True,
+def checked_points(name: str, a, rows: int | None = None, finite: bool = True,
             err: type[PicaError] = PicaError) -> np.ndarray:
     """Validated C-contiguous copy of an (N,3) coordinate array in the runtime float type."""
-    arr = _to_numpy(name, a)
+    arr = to_numpy_array(name, a)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise err(f"{name}: expected an (N,3) array of coordinates in metres, got shape {tuple(arr.shape)}")
     if rows is not None and arr.shape[0] != rows:
@@ -442,7 +440,7 @@ def _coords(name: str, a, rows: int | None = None, finite: bool = True,
     return out
 
 
-def _scalar(name: str, value, *, positive: bool = False, nonneg: bool = False) -> float:
+def checked_scalar(name: str, value, *, positive: bool = False, nonneg: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         if isinstance(value, (np.ndarray, torch.Tensor)) and np.ndim(value) == 0:
             value = float(value)
@@ -459,7 +457,7 @@ def _scalar(name: str, value, *, positive: bool = False, nonneg: bool = False) -
 
 
 def _faces_array(faces, num_vertices: int) -> np.ndarray:
-    arr = _to_numpy("faces", faces)
+    arr = to_numpy_array("faces", faces)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.shape[0] == 0:
         raise MeshError(f"faces: expected a non-empty (F,3) array of vertex indices, got shape {tuple(arr.shape)}")
     if arr.dtype.kind not in "iu":
@@ -491,7 +489,7 @@ class BodyCollider:
         self.num_vertices = int(num_vertices)
         self.faces = _faces_array(faces, self.num_vertices)
         self.num_faces = int(self.faces.shape[0])
-        self.cell_size_arg = None if cell_size is None else _scalar("cell_size", cell_size, positive=True)
+        self.cell_size_arg = None if cell_size is None else checked_scalar("cell_size", cell_size, positive=True)
         self._build_topology()
         self._cfg = None
         self._h0: float | None = None
@@ -581,7 +579,7 @@ class BodyCollider:
         area-weighted unit vertex normals, angle-weighted vertex pseudo-normals, and the
         uniform grid (each triangle registered in every cell its bounding box overlaps).
         """
-        v = _coords("vertices", vertices, rows=self.num_vertices, err=MeshError)
+        v = checked_points("vertices", vertices, rows=self.num_vertices, err=MeshError)
         self._check_runtime()
         if self._h0 is None:
             if self.cell_size_arg is not None:
@@ -640,8 +638,8 @@ class BodyCollider:
 
         ``radius`` above 10^6 grid cells is treated as 10^6 cells.
         """
-        r = _scalar("radius", radius, positive=True)
-        p = _coords("points", points)
+        r = checked_scalar("radius", radius, positive=True)
+        p = checked_points("points", points)
         self._check_runtime()
         if self._grid is None:
             raise PicaError("BodyCollider.query: no body positions yet; call update(vertices) first")
@@ -680,11 +678,11 @@ class BodyCollider:
         points along the direction away from their nearest point) until all considered
         points have signed distance >= ``eps * 0.999``.
         """
-        e = _scalar("eps", eps, nonneg=True)
-        r = _scalar("radius", radius, positive=True)
+        e = checked_scalar("eps", eps, nonneg=True)
+        r = checked_scalar("radius", radius, positive=True)
         if not e < r:
             raise PicaError(f"eps: expected a value < radius ({r}), got {e}")
-        x = _coords("points", points)
+        x = checked_points("points", points)
         self._check_runtime()
         if self._grid is None:
             raise PicaError("BodyCollider.push_out: no body positions yet; call update(vertices) first")
@@ -725,11 +723,11 @@ def collision_energy(x, p, n, eps: float, kappa: float) -> tuple[float, np.ndarr
     ``gap = eps - (x_i - p_i).n_i > 0`` and 0 elsewhere. Evaluated by a Taichi kernel (one
     write per item) and a float64 sum.
     """
-    e = _scalar("eps", eps, nonneg=True)
-    k = _scalar("kappa", kappa, nonneg=True)
-    xa = _coords("x", x)
-    pa = _coords("p", p, rows=xa.shape[0], finite=False)
-    na = _coords("n", n, rows=xa.shape[0], finite=False)
+    e = checked_scalar("eps", eps, nonneg=True)
+    k = checked_scalar("kappa", kappa, nonneg=True)
+    xa = checked_points("x", x)
+    pa = checked_points("p", p, rows=xa.shape[0], finite=False)
+    na = checked_points("n", n, rows=xa.shape[0], finite=False)
     active = np.isfinite(pa).all(axis=1)
     bad = active & ~np.isfinite(na).all(axis=1)
     if bad.any():
@@ -743,129 +741,3 @@ def collision_energy(x, p, n, eps: float, kappa: float) -> tuple[float, np.ndarr
         return 0.0, grad
     _k_energy(xa, pa, na, active.astype(np.int32), e, k, en, grad)
     return float(en.sum(dtype=np.float64)), grad
-
-
-# ----------------------------------------------------------------------------------------
-# torch
-# ----------------------------------------------------------------------------------------
-def _as_tensor(name: str, a) -> torch.Tensor:
-    if isinstance(a, torch.Tensor):
-        t = a
-    else:
-        t = torch.as_tensor(_to_numpy(name, a))
-    if t.ndim != 2 or t.shape[1] != 3:
-        raise PicaError(f"{name}: expected an (N,3) tensor of coordinates in metres, got shape {tuple(t.shape)}")
-    if not t.is_floating_point():
-        raise PicaError(f"{name}: expected a floating-point tensor, got dtype {t.dtype}")
-    return t
-
-
-class CollisionPenalty(torch.autograd.Function):
-    """Differentiable cubic body-collision penalty (paper Eq. 15 form).
-
-    ``forward(ctx, cloth_x (N,3), body_v (V,3), collider, eps, kappa, radius, mean)``: updates
-    ``collider`` with ``body_v``, queries the nearest body points of ``cloth_x`` within
-    ``radius`` (m) and returns the scalar
-    ``E = kappa * sum_i max(eps - (x_i - p_i).n_i, 0)^3`` (divided by N when ``mean``), where
-    ``p_i = sum_k bary_ik * body_v[face_ik]`` and ``n_i`` is the query's interpolated normal.
-    The query itself (face, barycentrics, normal) is not differentiated: ``backward`` holds
-    ``face``, ``bary`` and ``n_i`` fixed and returns
-    ``dE/dx_i = -3 kappa gap_i^2 n_i`` and ``dE/dbody_v[face_ik] += 3 kappa gap_i^2 bary_ik n_i``
-    (scaled by 1/N when ``mean``); None for the other arguments. Energy and gradients are
-    evaluated in torch in ``cloth_x``'s dtype.
-    """
-
-    @staticmethod
-    def forward(ctx, cloth_x, body_v, collider, eps, kappa, radius, mean):
-        if not isinstance(collider, BodyCollider):
-            raise PicaError(f"collider: expected a BodyCollider, got {type(collider).__name__}")
-        x = _as_tensor("cloth_x", cloth_x)
-        bv = _as_tensor("body_v", body_v)
-        e = _scalar("eps", eps, nonneg=True)
-        k = _scalar("kappa", kappa, nonneg=True)
-        r = _scalar("radius", radius, positive=True)
-        if bv.shape[0] != collider.num_vertices:
-            raise PicaError(f"body_v: expected {collider.num_vertices} rows (the collider's vertices), "
-                            f"got {bv.shape[0]}")
-        xd = x.detach()
-        bd = bv.detach().to(x.dtype)
-        pts = _coords("cloth_x", xd)
-        collider.update(_coords("body_v", bv.detach(), rows=collider.num_vertices))
-        res = collider._query(pts, r)
-        face = torch.from_numpy(res["face"])
-        idx = torch.nonzero(face >= 0).squeeze(1)
-        tri = torch.from_numpy(collider.faces.astype(np.int64))[face[idx]]
-        bary = torch.from_numpy(res["bary"]).to(x.dtype)[idx].to(x.device)
-        bary = bary / bary.sum(dim=1, keepdim=True)  # exact partition of unity in x's dtype
-        nrm = torch.from_numpy(res["normal"]).to(x.dtype)[idx].to(x.device)
-        tri = tri.to(x.device)
-        idx = idx.to(x.device)
-        p = (bary[:, :, None] * bd[tri]).sum(dim=1)
-        gap = e - ((xd[idx] - p) * nrm).sum(dim=1)
-        pos = gap > 0
-        idx, tri, bary, nrm, gap = idx[pos], tri[pos], bary[pos], nrm[pos], gap[pos]
-        scale = 1.0 / max(x.shape[0], 1) if mean else 1.0
-        energy = (k * scale) * (gap ** 3).sum()
-        ctx.save_for_backward(idx, tri, bary, nrm, gap)
-        ctx.kappa_scale = k * scale
-        ctx.x_meta = (x.shape, x.dtype)
-        ctx.v_meta = (bv.shape, bv.dtype)
-        return energy
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad_out):
-        idx, tri, bary, nrm, gap = ctx.saved_tensors
-        w = (3.0 * ctx.kappa_scale) * grad_out.to(gap.dtype) * gap ** 2  # dE/dgap
-        gx = gv = None
-        if ctx.needs_input_grad[0]:
-            shape, dtype = ctx.x_meta
-            gx = torch.zeros(shape, dtype=gap.dtype, device=gap.device)
-            gx[idx] = -w[:, None] * nrm
-            gx = gx.to(dtype)
-        if ctx.needs_input_grad[1]:
-            shape, dtype = ctx.v_meta
-            gv = torch.zeros(shape, dtype=gap.dtype, device=gap.device)
-            contrib = bary[:, :, None] * (w[:, None] * nrm)[:, None, :]
-            gv.index_add_(0, tri.reshape(-1), contrib.reshape(-1, 3))
-            gv = gv.to(dtype)
-        return gx, gv, None, None, None, None, None
-
-
-_CACHE: OrderedDict = OrderedDict()
-_CACHE_SIZE = 4
-
-
-def _collider_for(body_faces, num_vertices: int) -> BodyCollider:
-    f = _to_numpy("body_faces", body_faces)
-    if f.ndim != 2 or f.shape[1] != 3 or f.dtype.kind not in "iu":
-        raise MeshError(f"body_faces: expected an (F,3) integer array, got shape {tuple(f.shape)} dtype {f.dtype}")
-    f = np.ascontiguousarray(f, dtype=np.int64)
-    key = (num_vertices, f.shape, hashlib.blake2b(f.tobytes(), digest_size=16).digest())
-    col = _CACHE.get(key)
-    if col is None:
-        col = BodyCollider(f, num_vertices)
-        _CACHE[key] = col
-        while len(_CACHE) > _CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    else:
-        _CACHE.move_to_end(key)
-    return col
-
-
-def collision_penalty(cloth_x, body_v, body_faces, eps=0.002, kappa=1.0, radius=0.05, mean=True) -> torch.Tensor:
-    """Body-collision loss ``kappa/n * sum_i max(eps - (x_i - p_i).n_i, 0)^3`` (paper Eq. 15).
-
-    ``cloth_x`` (N,3) and ``body_v`` (V,3) tensors (m), ``body_faces`` (F,3) integer; ``eps``
-    (m) the contact offset, ``kappa`` the weight, ``radius`` (m) the contact search radius,
-    ``mean`` divides by N (else the plain sum). Differentiable w.r.t. ``cloth_x`` and
-    ``body_v`` as described in :class:`CollisionPenalty`. A :class:`BodyCollider` per face
-    array is built once and cached (the last few topologies).
-    """
-    x = _as_tensor("cloth_x", cloth_x)
-    bv = _as_tensor("body_v", body_v)
-    _scalar("eps", eps, nonneg=True)
-    _scalar("kappa", kappa, nonneg=True)
-    _scalar("radius", radius, positive=True)
-    col = _collider_for(body_faces, int(bv.shape[0]))
-    return CollisionPenalty.apply(x, bv, col, eps, kappa, radius, bool(mean))

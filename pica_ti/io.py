@@ -1,4 +1,5 @@
-"""meshio export of body and garment sequences: an XDMF time series and per-frame OBJ/PLY.
+"""Files: the one atomic write (:func:`atomic_path` and the helpers over it), PNG images, and the
+meshio export of body and garment sequences (an XDMF time series, per-frame OBJ/PLY).
 
 All writes are atomic: files are written under a temporary name in the target folder and
 moved into place with ``os.replace``, so an interrupted run never leaves a half file.
@@ -9,6 +10,7 @@ import json
 import os
 import shutil
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import meshio
@@ -17,14 +19,49 @@ import numpy as np
 FRAME_FORMATS = ("obj", "ply")
 
 
+@contextmanager
+def atomic_path(path: str | os.PathLike, suffix: str = ""):
+    """A temporary file beside ``path`` to write to: moved onto ``path`` when the ``with``
+    block ends, removed if it raises (an interrupt included). ``suffix`` ends the temporary
+    name, for writers that choose the format from it (``.npz``, ``.png``, ``.obj``)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp" + suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.chmod(tmp, 0o644)  # mkstemp creates 0600; outputs are meant to be shared
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def write_png(path: str | os.PathLike, img: np.ndarray) -> None:
+    """Write an (H,W) or (H,W,3) float image in [0,1] (or uint8, RGB) as PNG, atomically."""
+    import cv2
+
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        a = np.clip(np.round(a * 255.0), 0, 255).astype(np.uint8)
+    if a.ndim == 3:
+        a = a[..., ::-1]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:
+        raise OSError(f"could not encode {path}")
+    atomic_write_bytes(path, buf.tobytes())
 
 
 def atomic_write_json(path: str | os.PathLike, obj) -> None:

@@ -1,5 +1,6 @@
 import meshio
 import numpy as np
+import pytest
 
 from pica_ti.io import read_xdmf_sequence, write_frame_meshes, write_xdmf_sequence
 
@@ -37,3 +38,24 @@ def test_frame_meshes_obj_and_ply(tmp_path):
             assert np.allclose(m.points, x[i], atol=1e-6)
             assert np.array_equal(m.cells[0].data, f)
         assert not [p for p in (tmp_path / fmt).iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_atomic_path_replaces_only_on_success(tmp_path):
+    """The one atomic write: an error inside the block (an interrupt too) leaves the previous
+    file as it was and no temporary file behind; success replaces it."""
+    from pica_ti.io import atomic_path, atomic_write_text
+
+    target = tmp_path / "out.npz"
+    atomic_write_text(target, "old")
+    for exc in (RuntimeError, KeyboardInterrupt):
+        with pytest.raises(exc):
+            with atomic_path(target, ".npz") as tmp:
+                assert tmp.parent == tmp_path and tmp.name.endswith(".npz") and tmp != target
+                tmp.write_text("half")
+                raise exc()
+        assert target.read_text() == "old"
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz"]
+    with atomic_path(target, ".npz") as tmp:
+        np.savez(tmp, a=np.arange(3))  # a writer that picks its format from the name
+    assert np.load(target)["a"].tolist() == [0, 1, 2]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz"]

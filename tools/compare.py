@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     from pica_ti.bench.compare import add_front_analysis, compare_scene, plot_speed_vs_error, report_markdown
     from pica_ti.bench.methods import COMPARE_DEFAULT as DEFAULT_METHODS
     from pica_ti.bench.methods import METHODS
-    from pica_ti.io import atomic_write_json
+    from pica_ti.io import atomic_write_json, atomic_write_text
     from pica_ti.sim.scene import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -67,9 +67,7 @@ def main(argv=None) -> int:
         return 2
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
     atomic_write_json(out / "report.json", {"machine": machine, "scenes": reports})
-    tmp = out / "report.md.tmp"
-    tmp.write_text(report_markdown(reports, machine))
-    os.replace(tmp, out / "report.md")
+    atomic_write_text(out / "report.md", report_markdown(reports, machine))
     plot_speed_vs_error(reports, out / "speed_vs_error.png")
     print(f"wrote {out / 'report.json'}, {out / 'report.md'}, {out / 'speed_vs_error.png'}")
     return 0

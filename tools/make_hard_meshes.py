@@ -67,6 +67,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import trimesh
 
+    from pica_ti.io import atomic_path
+
     from pica_ti.mesh import ops as mesh_ops
 
     out = Path(args.out)
@@ -74,9 +76,8 @@ def main(argv=None) -> int:
     v, f = needle_skirt()
     ar = mesh_ops.aspect_ratios(v, f)
     path = out / "needle_skirt.obj"
-    tmp = out / ".needle_skirt.tmp.obj"
-    trimesh.Trimesh(v, f, process=False).export(tmp)
-    tmp.replace(path)
+    with atomic_path(path, ".obj") as tmp:
+        trimesh.Trimesh(v, f, process=False).export(tmp)
     print(f"{path}: {len(v)} vertices, {len(f)} faces, {int((ar > 50).sum())} faces with aspect ratio > 50 "
           f"(max {ar.max():.0f})")
     return 0

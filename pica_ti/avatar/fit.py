@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -24,7 +23,8 @@ from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.penalty import collision_penalty
 from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, load_perceptual, mse, normal_consistency,
                                    opacity_sparsity, perceptual, psnr, ssim)
-from pica_ti.avatar.subject import Subject, write_png
+from pica_ti.avatar.subject import Subject
+from pica_ti.io import atomic_path, write_png
 
 
 @dataclass
@@ -109,9 +109,8 @@ def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpip
 
 
 def _save(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def _subject_key(subject: Subject) -> str:

@@ -86,26 +86,6 @@ def camera_to_json(cam: Camera) -> dict:
             "width": int(cam.width), "height": int(cam.height)}
 
 
-def write_png(path: Path, img: np.ndarray) -> None:
-    """Write an (H,W) or (H,W,3) float image in [0,1] (or uint8) as PNG, atomically."""
-    import os
-
-    import cv2
-
-    a = np.asarray(img)
-    if a.dtype != np.uint8:
-        a = np.clip(np.round(a * 255.0), 0, 255).astype(np.uint8)
-    if a.ndim == 3:
-        a = a[..., ::-1]
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
-    if not ok:
-        raise OSError(f"could not encode {path}")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(buf.tobytes())
-    os.replace(tmp, path)
-
-
 # ----------------------------------------------------------------------------- loading
 def _read_json(path: Path) -> dict:
     if not path.is_file():

@@ -18,7 +18,8 @@ from pica_ti.cameras import Camera, ring_cameras
 from pica_ti.errors import PicaError
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.raster import ShadedMesh, shade_meshes
-from pica_ti.avatar.subject import FORMAT, VERSION, camera_to_json, frame_name, write_png
+from pica_ti.avatar.subject import FORMAT, VERSION, camera_to_json, frame_name
+from pica_ti.io import atomic_path, write_png
 
 BACKGROUND = (0.0, 0.0, 0.0)
 
@@ -94,15 +95,14 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
         for g in garments:
             meshes[g.name] = (cloth_x[g.name], res.garment_faces[g.name])
         write_xdmf_sequence(gt / "meshes.xdmf", meshes, res.times)
-        tmp = gt / ".trajectory.tmp.npz"
-        np.savez(tmp, body=body_x, metrics=json.dumps(sim), **cloth_x)
-        tmp.replace(traj_file)
+        with atomic_path(traj_file, ".npz") as tmp:
+            np.savez(tmp, body=body_x, metrics=json.dumps(sim), **cloth_x)
     np.savez(gt / "canonical.npz", body=body.rest_vertices.numpy(), body_faces=body.faces.numpy(),
              **{f"{g.name}": g.rest_vertices for g in garments}, **{f"{g.name}_faces": g.faces for g in garments})
-    np.savez(out / ".poses.tmp.npz", rotvec=motion.rotvec[:frames].astype(np.float64),
-             root_translation=motion.root_translation[:frames].astype(np.float64),
-             bone_names=np.array(motion.bone_names))
-    (out / ".poses.tmp.npz").replace(out / "poses.npz")
+    with atomic_path(out / "poses.npz", ".npz") as tmp:
+        np.savez(tmp, rotvec=motion.rotvec[:frames].astype(np.float64),
+                 root_translation=motion.root_translation[:frames].astype(np.float64),
+                 bone_names=np.array(motion.bone_names))
     atomic_write_json(out / "cameras.json", {n: camera_to_json(c) for n, c in zip(names, cams)})
     for kind in ("images", "masks", "labels"):
         for n in names:

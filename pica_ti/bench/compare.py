@@ -194,12 +194,8 @@ def plot_speed_vs_error(reports: dict, path) -> None:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=6, loc="best")
     fig.tight_layout()
-    from pathlib import Path
+    from pica_ti.io import atomic_path
 
-    path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=130)
+    with atomic_path(path, ".png") as tmp:
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
-    import os
-
-    os.replace(tmp, path)

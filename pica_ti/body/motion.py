@@ -28,8 +28,6 @@ from __future__ import annotations
 
 import math
 import numbers
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -258,22 +256,15 @@ class Motion:
         folder = path.parent if str(path.parent) else Path(".")
         if not folder.is_dir():
             raise MotionError(f"motion file {path}: folder {folder} does not exist")
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f,
-                         bone_names=np.array(self.bone_names, dtype=np.str_),
-                         rotvec=self.rotvec.astype(np.float32),
-                         root_translation=self.root_translation.astype(np.float32),
-                         fps=np.array(float(self.fps), dtype=np.float64),
-                         name=np.array(str(self.name), dtype=np.str_))
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        from pica_ti.io import atomic_path
+
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            np.savez(f,
+                     bone_names=np.array(self.bone_names, dtype=np.str_),
+                     rotvec=self.rotvec.astype(np.float32),
+                     root_translation=self.root_translation.astype(np.float32),
+                     fps=np.array(float(self.fps), dtype=np.float64),
+                     name=np.array(str(self.name), dtype=np.str_))
 
     @staticmethod
     def load(path, expected_bone_names: list[str] | None = None) -> "Motion":

@@ -110,11 +110,12 @@ class BodyModel:
 
     def save(self, path: str | os.PathLike) -> None:
         """Write the rigged mesh as ``.npz`` (the format :func:`load_body_file` reads)."""
-        tmp = f"{path}.tmp.npz"
-        np.savez(tmp, vertices=self.rest_vertices.numpy(), faces=self.faces.numpy(),
-                 weights=self.weights.numpy(), bone_names=np.array(self.bone_names),
-                 parents=self.parents.numpy(), bone_heads=self.bone_heads.numpy())
-        os.replace(tmp, path)
+        from pica_ti.io import atomic_path
+
+        with atomic_path(path, ".npz") as tmp:
+            np.savez(tmp, vertices=self.rest_vertices.numpy(), faces=self.faces.numpy(),
+                     weights=self.weights.numpy(), bone_names=np.array(self.bone_names),
+                     parents=self.parents.numpy(), bone_heads=self.bone_heads.numpy())
 
 
 def rotvec_to_matrix(rotvec: torch.Tensor) -> torch.Tensor:

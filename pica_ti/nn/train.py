@@ -32,6 +32,7 @@ from tqdm import tqdm
 from pica_ti.cloth.model import BodyFrame, ClothModel
 from pica_ti.cloth.stepper import GarmentCache
 from pica_ti.errors import PicaError
+from pica_ti.io import atomic_path, atomic_write_text
 from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
 
@@ -212,14 +213,13 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple
         seq = None
         if path.is_file():
             seq = _load_sequence(path)
-            if seq is not None and seq.spec.get("material") != s["material"] or seq.spec.get("params", {}) != s.get("params", {}):
+            if seq is not None and (seq.spec.get("material") != s["material"]
+                                    or seq.spec.get("params", {}) != s.get("params", {})):
                 seq = None
         if seq is None:
             seq = make_sequence(s, cfg)
-            tmp = path.with_suffix(".tmp")
-            with open(tmp, "wb") as fh:
+            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
                 pickle.dump(seq, fh)
-            os.replace(tmp, path)
         out.append((kind, seq))
     return [s for k, s in out if k == "train"], [s for k, s in out if k == "val"]
 
@@ -408,9 +408,9 @@ class Trainer:
 
 
 def atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """torch.save ``obj`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def export_weights(trainer: Trainer, path: Path, extra: dict | None = None) -> None:
@@ -445,9 +445,7 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
 
     def save():
         atomic_torch_save(tr.state(), state_path)
-        tmp = log_path.with_suffix(".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in tr.log))
-        os.replace(tmp, log_path)
+        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in tr.log))
 
     bar = tqdm(total=cfg.iterations, initial=tr.it, desc="train_gnn", unit="it", disable=not progress)
     t_start = time.perf_counter() - tr.seconds
@@ -476,10 +474,8 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
                "pool": [s.spec for s in train_pool], "val_pool": [s.spec for s in val_pool],
                "machine": _machine()}
     export_weights(tr, out_dir / f"{name}.pt", {"val_step_err_mm": summary["final_val_step_err_mm"]})
-    tmp = out_dir / f"{name}.json.tmp"
-    tmp.write_text(json.dumps({"train_config": cfg.to_json(), "network": tr.net.config, "summary": summary},
-                              indent=1))
-    os.replace(tmp, out_dir / f"{name}.json")
+    atomic_write_text(out_dir / f"{name}.json", json.dumps({"train_config": cfg.to_json(), "network": tr.net.config,
+                                                            "summary": summary}, indent=1))
     return tr
 
 

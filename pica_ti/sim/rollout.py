@@ -22,7 +22,7 @@ from pica_ti.cloth.contacts import body_proxy_faces
 from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
 from pica_ti.cloth.stepper import SkinnedStepper, Stepper, make_stepper
 from pica_ti.errors import PicaError
-from pica_ti.io import atomic_write_json, write_frame_meshes, write_xdmf_sequence
+from pica_ti.io import atomic_path, atomic_write_json, write_frame_meshes, write_xdmf_sequence
 from pica_ti.sim.metrics import frame_metrics, summarise, worst
 from pica_ti.sim.scene import Scene
 
@@ -220,12 +220,10 @@ class _Run:
     def save(self, path: Path, key: str, t: int) -> None:
         """Everything computed up to frame t, atomically (temp file then rename)."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as fh:
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             pickle.dump({"key": key, "t": t, "x": [s.x for s in self.states], "v": [s.v for s in self.states],
                          "traj": self.traj, "vel": self.vel, "per_frame": json.dumps(self.per_frame),
                          "step_times": self.step_times}, fh)
-        tmp.replace(path)
 
 
 def _scene_key(scene: Scene, stepper: str, n: int) -> str:

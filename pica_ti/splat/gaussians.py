@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import functools
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 
 from pica_ti.errors import PicaError
+from pica_ti.io import atomic_write_bytes
 
 K_MAX = 13                  # Gaussians per face in the paper
 DEFAULT_EPS = 1e-5          # m, normal-direction scale
@@ -227,12 +227,7 @@ def write_3dgs_ply(path: str | os.PathLike, means, scales, rotmats, opacity_logi
     header += "".join(f"property float {f}\n" for f in PLY_FIELDS) + "end_header\n"
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(header.encode("ascii"))
-        fh.write(data.astype("<f4").tobytes())
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    atomic_write_bytes(path, header.encode("ascii") + data.astype("<f4").tobytes())
     return path
 
 

@@ -5,8 +5,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from pica_ti.avatar.losses import vertex_normals
 from pica_ti.body.rig import (PART_NAMES, BodyModel, forward_kinematics, linear_blend_skinning, load_anny,
-                          load_body_file, rotvec_to_matrix, vertex_normals)
+                              load_body_file, rotvec_to_matrix)
 from pica_ti.errors import SceneError
 from pica_ti.mesh import ops as mesh_ops
 

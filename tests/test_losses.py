@@ -209,3 +209,23 @@ def test_optional_perceptual_term_loads_a_local_torchscript_file(tmp_path):
     (tmp_path / "junk.pt").write_text("not a model")
     with pytest.raises(PicaError, match="is not a TorchScript module"):
         load_perceptual(tmp_path / "junk.pt")
+
+
+def test_torch_vertex_normals_match_the_mesh_modules_and_backprop():
+    """The differentiable normals of the Laplacian loss are the numpy mesh normals (one
+    definition, two implementations pinned here), batched, with a finite-difference gradient."""
+    from pica_ti.avatar.losses import vertex_normals as torch_normals
+    from pica_ti.mesh.ops import vertex_normals as numpy_normals
+
+    rng = np.random.default_rng(3)
+    u, v = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5))
+    x = np.stack([u.ravel(), v.ravel(), 0.2 * np.sin(3 * u.ravel()) * np.cos(2 * v.ravel())], 1)
+    idx = np.arange(30).reshape(5, 6)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel()
+    f = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    X = np.stack([x, x + rng.normal(scale=0.01, size=x.shape)])
+    got = torch_normals(torch.from_numpy(X), torch.from_numpy(f)).numpy()
+    for t in range(2):
+        np.testing.assert_allclose(got[t], numpy_normals(X[t], f), atol=1e-12)
+    xt = torch.from_numpy(X[1]).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda y: torch_normals(y, torch.from_numpy(f)), (xt,), eps=1e-6, atol=1e-6)

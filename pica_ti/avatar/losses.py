@@ -108,6 +108,20 @@ def uniform_laplacian(vertices: torch.Tensor, faces) -> torch.Tensor:
     return torch.where(d[:, None] > 0, vertices - mean, torch.zeros_like(vertices))
 
 
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals, (T,V,3) or (V,3) like ``vertices``: the differentiable
+    twin of :func:`pica_ti.mesh.ops.vertex_normals` (tests/test_losses.py pins the two)."""
+    squeeze = vertices.dim() == 2
+    v = vertices[None] if squeeze else vertices
+    f = faces.long()
+    fn = torch.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]], dim=-1)
+    n = torch.zeros_like(v)
+    for k in range(3):
+        n = n.index_add(1, f[:, k], fn)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+    return n[0] if squeeze else n
+
+
 def laplacian_loss(vertices: torch.Tensor, faces, reference: torch.Tensor | None = None) -> torch.Tensor:
     """Laplacian smoothness (m^2), mean over vertices.
 
@@ -118,8 +132,6 @@ def laplacian_loss(vertices: torch.Tensor, faces, reference: torch.Tensor | None
     L = uniform_laplacian(vertices, faces)
     if reference is not None:
         return ((L - uniform_laplacian(reference.to(vertices.dtype), faces)) ** 2).sum(1).mean()
-    from pica_ti.body.rig import vertex_normals
-
     n = vertex_normals(vertices, torch.as_tensor(faces))
     return ((L * n).sum(1) ** 2).mean()
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from pica_ti.cameras import Camera
 from pica_ti.errors import PicaError
+from pica_ti.mesh.ops import vertex_normals
 
 LIGHT = np.array([0.35, 0.8, 0.5]) / np.linalg.norm([0.35, 0.8, 0.5])
 AMBIENT = 0.45
@@ -166,14 +167,6 @@ class ShadedMesh:
     label: int
 
 
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
-
-
 def shade_meshes(meshes: list[ShadedMesh], camera: Camera, supersample: int = 2,
                  background=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render ``meshes`` into ``camera``: (rgb (H,W,3), mask (H,W), label (H,W)) floats in
@@ -185,7 +178,7 @@ def shade_meshes(meshes: list[ShadedMesh], camera: Camera, supersample: int = 2,
     for m in meshes:
         v = np.asarray(m.vertices, np.float64)
         vs.append(v)
-        ns.append(_vertex_normals(v, np.asarray(m.faces, np.int64)))
+        ns.append(vertex_normals(v, np.asarray(m.faces, np.int64)))
         fs.append(np.asarray(m.faces, np.int64) + off)
         cs.append(np.asarray(m.canonical, np.float64))
         parts.append(np.full(len(v), m.part))

@@ -88,7 +88,7 @@ from tqdm import tqdm
 from pica_ti.bench.cloth import SIZES, machine, skirt_walk_setup
 from pica_ti.bench.methods import METHODS, NEWTON_PICA, REFERENCE, make_method
 from pica_ti.cloth.model import ClothModel, ClothState
-from pica_ti.cloth.energy import GRAVITY
+from pica_ti.constants import GRAVITY
 
 #: pica_ti rows, run on the same body-free scene: registered methods (pica_ti.bench.methods)
 PICA_SETTINGS = {f"pica_ti {METHODS[k].label}": k for k in NEWTON_PICA}

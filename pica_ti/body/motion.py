@@ -35,6 +35,7 @@ from typing import Callable
 
 import numpy as np
 
+from pica_ti.constants import GRAVITY  # noqa: F401  (the unit of peak_accel_g; re-exported)
 from pica_ti.errors import MotionError
 
 __all__ = [
@@ -77,8 +78,6 @@ MOTION_NAMES: tuple[str, ...] = ("rest", "walk", "run", "spin", "jump", "arm_swi
 #: Largest rotation angle (rad) a generated motion gives any bone other than ``root``.
 ROTATION_LIMIT: float = 2.5
 
-#: Standard gravity, m/s^2 (the unit of ``peak_accel_g``).
-GRAVITY: float = 9.81
 
 _REQUIRED_FIELDS = ("bone_names", "rotvec", "root_translation", "fps")
 
@@ -90,25 +89,16 @@ _REQUIRED_FIELDS = ("bone_names", "rotvec", "root_translation", "fps")
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
     """Rotation vectors (..., 3) [rad, axis*angle] -> rotation matrices (..., 3, 3), float64.
 
-    Rodrigues' formula with Taylor series near zero angle.
-    """
+    The numpy face of :func:`pica_ti.body.rig.rotvec_to_matrix` (Rodrigues' formula, one
+    implementation for skinning and motions)."""
+    import torch
+
+    from pica_ti.body.rig import rotvec_to_matrix as rodrigues
+
     r = np.asarray(rotvec, dtype=np.float64)
     if r.shape[-1:] != (3,):
         raise MotionError(f"rotvec_to_matrix: expected shape (..., 3), got {r.shape}")
-    th2 = np.sum(r * r, axis=-1)
-    th = np.sqrt(th2)
-    small = th < 1e-4
-    th_safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0 + th2 * th2 / 120.0, np.sin(th_safe) / th_safe)
-    b = np.where(small, 0.5 - th2 / 24.0 + th2 * th2 / 720.0,
-                 (1.0 - np.cos(th_safe)) / (th_safe * th_safe))
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    zero = np.zeros_like(x)
-    k = np.stack([np.stack([zero, -z, y], -1),
-                  np.stack([z, zero, -x], -1),
-                  np.stack([-y, x, zero], -1)], -2)
-    eye = np.broadcast_to(np.eye(3), k.shape)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    return rodrigues(torch.from_numpy(np.ascontiguousarray(r))).numpy()
 
 
 def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:

@@ -17,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pica_ti.errors import MeshError, SceneError
+from pica_ti.errors import SceneError
+
 
 log = logging.getLogger(__name__)
 
@@ -168,19 +169,6 @@ def linear_blend_skinning(rest: torch.Tensor, weights: torch.Tensor, G: torch.Te
     """
     A = torch.einsum("vj,tjab->tvab", weights, G[..., :3, :])  # (T,V,3,4) blended transforms
     return (A[..., :3] @ rest[None, :, :, None])[..., 0] + A[..., 3]
-
-
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted unit vertex normals, (T,V,3) or (V,3) like ``vertices``."""
-    squeeze = vertices.dim() == 2
-    v = vertices[None] if squeeze else vertices
-    f = faces.long()
-    fn = torch.cross(v[:, f[:, 1]] - v[:, f[:, 0]], v[:, f[:, 2]] - v[:, f[:, 0]], dim=-1)
-    n = torch.zeros_like(v)
-    for k in range(3):
-        n = n.index_add(1, f[:, k], fn)
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-20)
-    return n[0] if squeeze else n
 
 
 def validate_phenotype(phenotype: dict, where: str) -> dict:

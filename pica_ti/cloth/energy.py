@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-GRAVITY = 9.81
+from pica_ti.constants import GRAVITY
+
 TERMS = ("inertia", "gravity", "stretch", "shear", "bending", "damping", "collision", "friction")
 PARAMS = ("density", "stretch", "shear", "bending")
 

@@ -21,7 +21,8 @@ import taichi as ti
 import torch
 
 from pica_ti import runtime
-from pica_ti.cloth.energy import GRAVITY, StepInputs, material_params
+from pica_ti.cloth.energy import StepInputs, material_params
+from pica_ti.constants import GRAVITY
 from pica_ti.errors import PicaError
 
 CG_BLOCK = 8  # PCG iterations per kernel launch: launch overhead dominates small meshes

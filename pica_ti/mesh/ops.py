@@ -449,7 +449,13 @@ def clean_submesh(vertices: np.ndarray, faces: np.ndarray, where: str
 # ----------------------------------------------------------------------------
 
 def _closest_on_triangles(p, a, b, c):
-    """Closest points on triangles (a, b, c) to p; all (..., 3).  Ericson's regions."""
+    """Closest points on triangles (a, b, c) to p; all (..., 3).  Ericson's regions.
+
+    The remesher's own form of :func:`pica_ti.mesh.query.closest_point_on_triangles` (the
+    point directly, broadcasting over candidate sets): its rounding steers the remesher's
+    flips and collapses, and switching to the barycentric form changed the pants template's
+    topology (671 face indices, 746 vertices reordered), so a switch belongs with a
+    re-measurement of the shipped garments."""
     ab = b - a
     ac = c - a
     ap = p - a

@@ -9,7 +9,7 @@ from pica_ti.avatar.losses import vertex_normals
 from pica_ti.body.rig import (PART_NAMES, BodyModel, forward_kinematics, linear_blend_skinning, load_anny,
                               load_body_file, rotvec_to_matrix)
 from pica_ti.errors import SceneError
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 
 
 def toy_rig():

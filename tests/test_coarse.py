@@ -13,7 +13,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
 from pica_ti import runtime
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 from pica_ti.cloth.model import ClothModel
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.cloth.material import Material

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 from pica_ti.errors import MeshError, SceneError
 from pica_ti.cloth.garment import MIN_CLEARANCE, TEMPLATES, load_garment_mesh, make_template, transfer_weights
 from pica_ti.mesh.query import TriangleMeshQuery

@@ -459,7 +459,7 @@ def test_strain_limiting_shortens_over_long_edges_and_keeps_pins():
     """One over-long edge is brought exactly to the limit (split between free ends, all on the
     free end when the other is pinned); on a heavily stretched hanging sheet more passes get
     closer to the limit, and pinned vertices never move."""
-    from pica_ti.mesh import ops as mesh_ops
+    from pica_ti.mesh import topology as mesh_ops
     from pica_ti.nn.stepper import limit_strain
 
     x = np.array([[0.0, 0.0, 0.0], [0.2, 0.0, 0.0]])

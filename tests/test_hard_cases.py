@@ -40,7 +40,7 @@ def test_hard_scenes_cover_the_issue_list():
     names = {p.stem for p in HARD}
     assert {"dt_15", "stiff_10x", "soft_10x", "spin_3rps", "jump_3g", "arms_through_skirt", "inside_5mm",
             "needles", "light_fabric", "heavy_fabric"} <= names
-    from pica_ti.mesh import ops as mesh_ops
+    from pica_ti.mesh import topology as mesh_ops
     import trimesh
     import numpy as np
 

@@ -215,7 +215,7 @@ def test_torch_vertex_normals_match_the_mesh_modules_and_backprop():
     """The differentiable normals of the Laplacian loss are the numpy mesh normals (one
     definition, two implementations pinned here), batched, with a finite-difference gradient."""
     from pica_ti.avatar.losses import vertex_normals as torch_normals
-    from pica_ti.mesh.ops import vertex_normals as numpy_normals
+    from pica_ti.mesh.topology import vertex_normals as numpy_normals
 
     rng = np.random.default_rng(3)
     u, v = np.meshgrid(np.linspace(0, 1, 6), np.linspace(0, 1, 5))

@@ -1,4 +1,4 @@
-"""Tests of pica_ti.mesh.ops against hand counts, analytic surfaces and trimesh."""
+"""Tests of pica_ti.mesh.topology against hand counts, analytic surfaces and trimesh."""
 
 import time
 
@@ -8,7 +8,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pica_ti.errors import MeshError
-from pica_ti.mesh.ops import (
+from pica_ti.mesh.topology import (
     aspect_ratios,
     boundary_loops,
     clean_submesh,

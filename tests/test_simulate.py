@@ -9,7 +9,7 @@ import pytest
 import yaml
 
 from pica_ti.io import read_xdmf_sequence
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 
 ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("frames", "stepper", "ms_per_frame", "any_nan", "max_speed", "penetration_fraction_max", "stretch_max")

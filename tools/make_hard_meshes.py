@@ -19,7 +19,7 @@ import numpy as np
 
 def needle_skirt(seed: int = 0, splits: int = 40, t: float = 0.01):
     """(vertices, faces) of the default skirt with ``splits`` edges split at fraction t."""
-    from pica_ti.mesh import ops as mesh_ops
+    from pica_ti.mesh import topology as mesh_ops
     from pica_ti.body.rig import load_anny
     from pica_ti.cloth.garment import make_template
 
@@ -69,7 +69,7 @@ def main(argv=None) -> int:
 
     from pica_ti.io import atomic_path
 
-    from pica_ti.mesh import ops as mesh_ops
+    from pica_ti.mesh import topology as mesh_ops
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

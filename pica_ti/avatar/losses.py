@@ -110,7 +110,7 @@ def uniform_laplacian(vertices: torch.Tensor, faces) -> torch.Tensor:
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals, (T,V,3) or (V,3) like ``vertices``: the differentiable
-    twin of :func:`pica_ti.mesh.ops.vertex_normals` (tests/test_losses.py pins the two)."""
+    twin of :func:`pica_ti.mesh.topology.vertex_normals` (tests/test_losses.py pins the two)."""
     squeeze = vertices.dim() == 2
     v = vertices[None] if squeeze else vertices
     f = faces.long()

@@ -14,7 +14,7 @@ import numpy as np
 
 from pica_ti.cameras import Camera
 from pica_ti.errors import PicaError
-from pica_ti.mesh.ops import vertex_normals
+from pica_ti.mesh.topology import vertex_normals
 
 LIGHT = np.array([0.35, 0.8, 0.5]) / np.linalg.norm([0.35, 0.8, 0.5])
 AMBIENT = 0.45

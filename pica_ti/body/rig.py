@@ -193,7 +193,7 @@ def _anny_cached(topology: str, pheno_items: tuple) -> BodyModel:
         pass
     import anny  # imported lazily: it builds a cache on first use (about a minute)
 
-    from pica_ti.mesh.ops import largest_component
+    from pica_ti.mesh.topology import largest_component
 
     model = anny.Anny(topology=topology, rig="anny")
     with torch.no_grad():
@@ -240,7 +240,7 @@ def load_anny(phenotype: dict | None = None, topology: str = "notoes_collapse10p
 def load_body_file(path: str | os.PathLike, where: str | None = None) -> BodyModel:
     """A rigged body from ``.npz`` with vertices (V,3), faces (F,3), weights (V,J),
     bone_names (J,), parents (J,) and bone_heads (J,3), metres, y up."""
-    from pica_ti.mesh.ops import validate_mesh
+    from pica_ti.mesh.topology import validate_mesh
 
     path = Path(path)
     where = where or str(path)

@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 
 from pica_ti.cloth.energy import ContactSet
 from pica_ti.cloth.model import ClothModel
-from pica_ti.mesh.ops import vertex_normals
+from pica_ti.mesh.topology import vertex_normals
 
 
 @dataclass

@@ -16,7 +16,7 @@ import numpy as np
 from pica_ti.body.rig import BodyModel, load_anny
 from pica_ti.errors import MeshError, SceneError
 from pica_ti.mesh.query import TriangleMeshQuery
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 from pica_ti.cloth.material import Material  # noqa: F401  (garments carry one; re-exported)
 
 MIN_CLEARANCE = 0.004  # m: rest-pose gap kept between cloth and body skin

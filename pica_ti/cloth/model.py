@@ -13,7 +13,7 @@ import torch
 
 from pica_ti.errors import PicaError
 from pica_ti.cloth.material import Material
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 
 if TYPE_CHECKING:
     from pica_ti.cloth.garment import Garment

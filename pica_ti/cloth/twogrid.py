@@ -22,7 +22,7 @@ from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.csgraph import shortest_path
 
 from pica_ti import runtime
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 from pica_ti.cloth.energy import StepInputs
 
 

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import breadth_first_order, connected_components, shortest_path
 
 from pica_ti.errors import MeshError
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 
 TARGET_DIAMETER = 12  # hops: the coarsest level is crossed in a few message-passing steps
 

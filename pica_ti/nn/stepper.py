@@ -33,7 +33,7 @@ from pica_ti.cloth.stepper import FrameMotion, GarmentCache, Stepper, Substep, c
 from pica_ti.cloth.energy import StepInputs, material_params
 from pica_ti.errors import PicaError
 from pica_ti.kernels.strain import StrainLimiter
-from pica_ti.mesh import ops as mesh_ops
+from pica_ti.mesh import topology as mesh_ops
 from pica_ti.nn import features as F
 from pica_ti.cloth.twogrid import cluster_labels, coarse_correction, two_grid_cycle
 from pica_ti.nn.gnn import ClothGNN, aggregation_matrix

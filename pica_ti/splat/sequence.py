@@ -19,7 +19,7 @@ from tqdm import tqdm
 from pica_ti import runtime
 from pica_ti.cameras import Camera, ring_cameras
 from pica_ti.io import atomic_write_json, write_png
-from pica_ti.mesh.ops import face_normals
+from pica_ti.mesh.topology import face_normals
 from pica_ti.splat.gaussians import MeshGaussians, gaussians_per_face, mesh_gaussians, write_3dgs_ply
 from pica_ti.splat.render import render
 

@@ -1,4 +1,4 @@
-"""Tests of pica_ti.mesh.topology against hand counts, analytic surfaces and trimesh."""
+"""Tests of pica_ti.mesh.topology and pica_ti.mesh.remesh against hand counts, analytic surfaces and trimesh."""
 
 import time
 
@@ -8,6 +8,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from pica_ti.errors import MeshError
+from pica_ti.mesh.remesh import remesh_isotropic
 from pica_ti.mesh.topology import (
     aspect_ratios,
     boundary_loops,
@@ -17,7 +18,6 @@ from pica_ti.mesh.topology import (
     face_areas,
     face_normals,
     largest_component,
-    remesh_isotropic,
     unique_edges,
     validate_mesh,
     vertex_normals,

@@ -17,6 +17,7 @@ from pica_ti.body.rig import BodyModel, load_anny
 from pica_ti.errors import MeshError, SceneError
 from pica_ti.mesh.query import TriangleMeshQuery
 from pica_ti.mesh import topology as mesh_ops
+from pica_ti.mesh.remesh import remesh_isotropic
 from pica_ti.cloth.material import Material  # noqa: F401  (garments carry one; re-exported)
 
 MIN_CLEARANCE = 0.004  # m: rest-pose gap kept between cloth and body skin
@@ -244,7 +245,7 @@ def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body:
     """Remesh (when ``edge_length``), clear the body, pick pins, transfer weights."""
     mesh_ops.validate_mesh(v, f, where=where)
     if edge_length:
-        v, f = mesh_ops.remesh_isotropic(v, f, edge_length, where=where)
+        v, f = remesh_isotropic(v, f, edge_length, where=where)
     q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
     v = push_out_of_body(v, q, MIN_CLEARANCE)
     mesh_ops.validate_mesh(v, f, where=where)

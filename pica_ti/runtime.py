@@ -4,8 +4,7 @@ The backend and the floating-point precision come from one setting: the argument
 :func:`init`, falling back to the environment variables ``PICA_TI_ARCH`` (``cpu`` default,
 ``cuda``, ``vulkan``) and ``PICA_TI_PRECISION`` (``f32`` default, ``f64`` for gradient
 checks); ``PICA_TI_THREADS`` caps the CPU backend's threads (default: every core), e.g. 1
-for a background job beside another one, where two threads per core run several times
-slower than one. ``PICA_TI_CLOTH_LOOPS`` (``parallel`` default, ``serial``) makes the cloth
+for a background job beside another one, where two threads per core run slower than one. ``PICA_TI_CLOTH_LOOPS`` (``parallel`` default, ``serial``) makes the cloth
 energy kernels run their loops on one thread (see :func:`cloth_loops_serial`).
 ``PICA_TI_BLAS_THREADS`` (default 1) caps numpy's BLAS threads (see :func:`limit_blas_threads`).
 Kernels ask :func:`real` for their float type and call :func:`ensure` first.
@@ -73,9 +72,8 @@ def cpu_threads() -> int | None:
 def cloth_loops_serial() -> bool:
     """Whether the cloth energy kernels (pica_ti/kernels/energy.py) run their loops serially:
     ``$PICA_TI_CLOTH_LOOPS`` = ``parallel`` (default) or ``serial``; on a GPU always parallel.
-    On this project's 2-core VM each parallel loop costs 150-250 us to dispatch, more than a
-    serial loop over 30k springs takes, so serial loops are faster there at garment sizes
-    (NOTES.md has the figures); on a many-core CPU parallel loops should win."""
+    On a few-core CPU dispatching a parallel loop can cost more than a serial loop over a
+    garment's springs (NOTES.md has the figures); on a many-core CPU parallel loops should win."""
     mode = os.environ.get(ENV_CLOTH_LOOPS, "").strip().lower() or "parallel"
     if mode not in ("parallel", "serial"):
         raise PicaError(f"${ENV_CLOTH_LOOPS} must be 'parallel' or 'serial', got {mode!r}")
@@ -88,9 +86,7 @@ def limit_blas_threads() -> int | None:
     inside torch's package (whose matmuls the network needs) is capped. The steppers' BLAS
     calls are small (skinning's (N,J) x (J,12) product, a 384x384 solve), but OpenBLAS's
     idle workers spin for about 0.1 s after each threaded call and take a core from Taichi's
-    and torch's threads. At 4879 vertices on this 2-core VM the neural stepper took 148-181
-    ms a frame with the default pool and 88-118 with one thread (3 alternating rounds).
-    Returns the cap set (None: left alone)."""
+    and torch's threads (NOTES.md has the effect on the neural stepper). Returns the cap set (None: left alone)."""
     value = os.environ.get(ENV_BLAS_THREADS, "").strip().lower() or "1"
     if value == "all":
         return None

@@ -4,7 +4,7 @@
     python tools/bench.py --out bench.json [--quick] [--only cloth|splat|newton] [--sizes 1k,5k] [--settings implicit,neural]
 
 ``--only newton`` runs the optional side-by-side with the ``newton`` package's VBD and XPBD
-cloth solvers (pica_ti/bench_newton.py; needs the ``bench`` extra: ``pip install -e .[bench]``).
+cloth solvers (pica_ti/bench/newton.py; needs the ``bench`` extra: ``pip install -e .[bench]``).
 It runs only when asked for.
 
 Writes machine-readable JSON (atomically) and prints a table. Timings are of this machine;

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Neural-vs-classical comparison runner: speed against error (see pica_ti/compare.py).
+"""Neural-vs-classical comparison runner: speed against error (see pica_ti/bench/compare.py).
 
     python tools/compare.py --scene scenes/default.yaml [--scene S2 ...] --out DIR
 

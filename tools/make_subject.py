@@ -5,7 +5,7 @@
 
 Simulates SCENE (body and garment), rasterizes it (triangles, solid texture, Lambertian
 light; not the Gaussian splatter) from N ring cameras into DIR in the subject folder format
-(see pica_ti/subject.py and the README), holds K views out for evaluation, and saves the true
+(see pica_ti/avatar/subject.py and docs/fitting.md), holds K views out for evaluation, and saves the true
 meshes in DIR/gt/. Interrupted runs continue with --resume.
 """
 from __future__ import annotations

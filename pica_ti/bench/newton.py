@@ -5,7 +5,7 @@ has two particle cloth solvers, VBD (vertex block descent) and XPBD. This module
 same skirt as :mod:`pica_ti.bench.cloth` in Newton, drives the same pinned waist, steps both
 solvers on Warp's ``cpu`` device and compares them with pica_ti's settings in the same run.
 
-The scene: the bench_cloth skirt (``SIZES``) on the walking Anny body, gravity, dt = 1/30 s,
+The scene: the cloth benchmark's skirt (:mod:`pica_ti.bench.cloth`, ``SIZES``) on the walking Anny body, gravity, dt = 1/30 s,
 pinned waist vertices following the body by linear blend skinning,
 **without body collision, in every solver**. Newton's particle-shape contact collides
 particles with rigid shapes (a mesh shape is rigid, moved by a body transform); it has no
@@ -16,7 +16,7 @@ for which the classical stepper allocates no collider and takes no contacts (no 
 No self-collision either (pica_ti has none). The legs therefore pass through the skirt; the
 garment still swings, stretches and folds under the moving waist.
 
-Parameter mapping (pica_ti's ``ClothModel``, README "Cloth model"; rest lengths L, areas A)
+Parameter mapping (pica_ti's ``ClothModel``, docs/cloth.md; rest lengths L, areas A)
 -------------------------------------------------------------------------------------------
 Newton can hold pica_ti's mass-spring model term for term, so the mapping is exact except
 where noted; both solvers get the same model:
@@ -51,12 +51,8 @@ Where the models and schemes differ: pica_ti solves the implicit-Euler increment
 with Newton's method (PSD-projected springs, Gauss-Newton hinges) and a line search. VBD
 minimises the *same* incremental potential, by Gauss-Seidel over a vertex colouring, one
 3x3 block per vertex; a fully converged VBD step should be the same implicit-Euler step.
-Measured (984-vertex skirt, one frame from a pica_ti reference state, VBD iterated to a
-standstill at 1600-4000 iterations, pica_ti at 200 Newton iterations / 1e-8 m): the two
-differ by 0.60 mm mean, 9.0 mm max; with damping 0 in both, 0.09 mm mean, 6.8 mm max, the
-max at a vertex next to the waistband (compressed springs make the energy non-convex
-there, so the two may stop in different minima; not proven). So the damping difference
-above is most of the mean gap. The "fixed point check" row (VBD, one substep, 400
+Converged, the two agree closely, and most of the remaining gap is the damping difference
+above (the measured figures are in docs/cloth.md and NOTES.md). The "fixed point check" row (VBD, one substep, 400
 iterations) shows this gap plus VBD's remaining error at 400 iterations. XPBD solves the springs and hinges as compliant constraints (Jacobi, per
 constraint, Newton's kernels add the corrections without averaging); its converged answer
 is close to, but not exactly, implicit Euler on the same energy, and it discretises the

@@ -101,7 +101,7 @@ def run_splat_benchmark(quick: bool) -> dict:
 
     quick: 256x256 only, 10k and 50k Gaussians, 3 timed repetitions; otherwise 256x256 and
     512x512, 10k / 50k / 200k, 7 repetitions. The reference is timed once per case after one
-    warm-up call (it takes seconds; quick mode runs about a minute, full mode several).
+    warm-up call (it is slow).
     Times are wall-clock milliseconds after one warm-up call (kernels compiled); "min" is
     the figure to compare (the machine may be shared), "median" shows the spread, and
     "cpu_ms_of_min" the process CPU time (all threads) of the fastest call. The load average

@@ -23,7 +23,7 @@ from pica_ti.errors import SceneError
 log = logging.getLogger(__name__)
 
 #: Anny topologies from coarsest to finest, with their vertex counts after dropping the
-#: eyes and tongue (measured on anny 0.6.2): see README.
+#: eyes and tongue (measured on anny 0.6.2): see docs/scenes.md.
 ANNY_TOPOLOGIES = ("notoes_collapse3pc", "notoes_collapse5pc", "notoes_collapse10pc", "notoes", "anny")
 PHENOTYPE_KEYS = ("gender", "age", "muscle", "weight", "height", "proportions",
                   "cupsize", "firmness", "african", "asian", "caucasian")

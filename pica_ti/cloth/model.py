@@ -57,7 +57,7 @@ class ClothModel:
     ``shear`` (S,2) joining the two opposite vertices of each interior edge; bending hinges
     ``hinges`` (H,4) on the interior edges (see :func:`hinges_of`).
 
-    Material mapping (documented in README "Cloth model"): with rest areas A_t,
+    Material mapping (documented in docs/cloth.md): with rest areas A_t,
 
     * stretch spring e:  k_e = stretch * sum_{t adjacent e} A_t / L_e^2          (N/m)
     * shear spring s:    k_s = shear * (A_1 + A_2) / (2 L_s^2)                   (N/m)

@@ -3,7 +3,7 @@ vertex clusters and a block-Jacobi smoother. The neural stepper corrects the net
 answer with it; the classical stepper's ``solver="twogrid"`` uses it in place of Newton-PCG.
 
 The network's error on held-out motions is smooth: the garment as a whole lags or leads the
-waist by 5-13 mm, the lowest modes of the cloth, which a few hops of message passing carry
+waist (NOTES.md has the figures), the lowest modes of the cloth, which a few hops of message passing carry
 worst. One Galerkin Newton step on the incremental potential restricted to piecewise-constant
 displacements of ``C`` vertex clusters removes much of it for the cost of one gradient, one
 Hessian evaluation and a dense 3C x 3C solve: with ``C = 1`` it is a rigid translation of all
@@ -63,8 +63,7 @@ class _GalerkinPlan:
     atomics and no per-step sparse-sparse products. A spring inside one cluster, or a hinge
     with all four vertices in one, does not deform under that cluster's translation (its
     blocks cancel; a dihedral angle's gradient sums to zero), so only the elements that span
-    clusters enter (at 4879 vertices and 128 clusters: 7.5k of 15k springs, 5.5k of 14k
-    hinges)."""
+    clusters enter (about half of them at 128 clusters)."""
 
     def __init__(self, model, labels: np.ndarray, C: int):
         import taichi as ti
@@ -198,8 +197,7 @@ def two_grid_cycle(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarr
     fall) is then taken exactly and the smoother only sees the fine error; the coarse step
     after it removes the smooth error the smoother's uneven diagonal scaling puts back.
     Each coarse step assembles and factors its own Hessian: reusing the first step's factor
-    saved about 13 ms per step at 5k vertices but cost accuracy (held-out run, two sweeps
-    after the network: 2.52 -> 3.10 mm)."""
+    was faster but less accurate (NOTES.md, "Reusing the first coarse step's Cholesky factor")."""
     K.set_inputs(inputs)  # once: every stage below evaluates the same energy
     x = _coarse_steps(K, model, x, labels, 1)
     if smooth:

@@ -3,8 +3,8 @@
 The layout is :data:`pica_ti.nn.features.EDGE_FEATURES`: offset x_r - x_s over the rest
 length (3), strain at x and at the inertial guess (2), rest offset over rest length (3) and
 log(rest length / 3 cm) (1). The static columns are computed once per garment, in float64
-then rounded to float32 as the numpy reference does. At 4879 vertices (68,172 edges over
-three levels) the numpy version took 11-16 ms a step, most of it gathers and temporaries.
+then rounded to float32 as the numpy reference does. One loop replaces the numpy version's
+gathers and temporaries (NOTES.md has the timings).
 """
 import numpy as np
 import taichi as ti

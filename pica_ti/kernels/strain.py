@@ -8,8 +8,8 @@ Passes repeat until no edge is over or ``iterations`` passes have run.
 
 Per-edge corrections are written per edge and gathered per vertex through a CSR incidence
 list, so no float atomics are needed. On the CPU backend all passes run in one serial
-kernel: one pass over a 5k-vertex garment (15k edges) costs less than the 150-250 us this
-VM's Taichi spends dispatching one parallel loop, and 50 passes would launch 100 of them.
+kernel: on a few-core CPU one pass over a garment costs less than dispatching one parallel
+loop, and 50 passes would launch 100 of them (NOTES.md has the figures).
 On a GPU each pass is two parallel loops (on a many-core CPU those might win too; the
 choice is made by the backend only). Positions are float64 whatever the runtime
 precision: the safeguard edits the stepper's float64 state in place of a solver, and

@@ -12,10 +12,9 @@ projections are computed once per node instead of once per edge, which cuts that
 cost about threefold on a triangle mesh (6 directed edges per vertex).
 
 Inference (no autograd) can sum messages with a sparse CSR matrix per level (see
-:func:`aggregation_matrix`): at 4879 vertices that sum took 70 us against 650-930 for
-``index_add_`` (28,822 edges, latent 16, 2 threads). Its backward is slower than
-``index_add_``'s (5.7 against 2.3 ms), so training keeps ``index_add_``. Rows are gathered
-with ``index_select``, 3-4x faster than advanced indexing at that size.
+:func:`aggregation_matrix`), much faster than ``index_add_``; its backward is slower than
+``index_add_``'s, so training keeps ``index_add_``. Rows are gathered with ``index_select``,
+faster than advanced indexing (NOTES.md has the timings).
 """
 from __future__ import annotations
 

@@ -12,8 +12,8 @@ the body at t carried with the surface to t+1, within BODY_RADIUS). With
 along its contact normal is moved out to ``eps/2`` (a position-level projection, the cheap
 classical safeguard HOOD does without), and edges stretched beyond ``strain_limit`` times
 their rest length are shortened by strain limiting (Provot 1995; up to 50 passes). Both are
-on by default because the network alone drifts in long rollouts (stretch 2.57 after 60
-frames of the default scene); compare.py reports the raw network too.
+on by default because the network alone drifts in long rollouts (NOTES.md, "Safeguards");
+compare.py reports the raw network too.
 
 :func:`step_problem` builds the features and the energy inputs of one step; the stepper and
 the trainer share it, so the network is trained on exactly what it sees at run time.
@@ -286,13 +286,13 @@ def correct(model: ClothModel, cache: NeuralGarment, inputs: StepInputs, x: np.n
 
     smooth = 0: ``iterations`` coarse Galerkin steps over ``clusters`` clusters, frictionless,
     as the network is stepped (friction lagged from the raw network answer, which may sit
-    inside the body, glued the jump's skirt in this form: held-out error 5.1 -> 6.7 mm).
+    inside the body, glued the jump's skirt to the legs in this form).
     smooth = k > 0: a two-grid cycle (:func:`pica_ti.cloth.twogrid.two_grid_cycle`: coarse step,
     then ``sweeps`` times k Jacobi steps and a coarse step) on the energy with friction, its
     normal force lagged from ``friction_from`` (N,3) (default: ``x``), as the classical
     solver's second pass lags it from its first. The stepper lags it from the network's
-    base (the inertial guess plus one Jacobi step): on the held-out run 3.08 mm against
-    3.78 from the network's answer, whose contact depths are its least trained output.
+    base (the inertial guess plus one Jacobi step), more accurate on held-out motions than the
+    network's answer, whose contact depths are its least trained output (NOTES.md).
     Every stage only lowers its energy."""
     if cache.clusters is None or cache.cluster_count != clusters:
         cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, clusters)

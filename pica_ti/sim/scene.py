@@ -2,7 +2,7 @@
 
 Every error names the scene file and the key path (``garments[0].material.density``) and
 says what was expected. Relative paths in a scene are relative to the scene file.
-See README "Scene files" for the schema.
+See docs/scenes.md for the schema.
 """
 from __future__ import annotations
 

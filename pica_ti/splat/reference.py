@@ -95,7 +95,7 @@ def _blend(p: dict, order: torch.Tensor, feat, bg, pxf, pyf):
 
 def render_reference(means, scales, opacity_logits, colours, cameras, *, quats=None, rotmats=None, labels=None,
                      background=None, near: float = DEFAULT_NEAR, tile_cull: bool = False) -> RenderOutput:
-    """Same arguments and outputs as :func:`pica_ti.render.render`, computed densely in torch
+    """Same arguments and outputs as :func:`pica_ti.splat.render.render`, computed densely in torch
     (in the inputs' dtype). ``tile_cull`` evaluates tile by tile (same result, less memory)."""
     inp = check_inputs(means, scales, opacity_logits, colours, cameras, quats, rotmats, labels, background, near)
     cams, dt = inp.cams, means.dtype

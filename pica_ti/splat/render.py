@@ -202,7 +202,7 @@ def _depth_order(depth: torch.Tensor, ntile: torch.Tensor):
             vis = np.flatnonzero(nt[c] > 0)
             if d.dtype == np.float32:
                 # depth > near > 0, so its float32 bits sort like the value: one SIMD sort of
-                # (bits << 32 | index) keys is a stable argsort, ~8x faster than numpy's
+                # (bits << 32 | index) keys is a stable argsort, much faster than numpy's
                 keys = (d[c, vis].view(np.uint32).astype(np.uint64) << np.uint64(32)) | vis.astype(np.uint64)
                 keys.sort()
                 order[c, :len(vis)] = (keys & np.uint64(0xFFFFFFFF)).astype(np.int32)

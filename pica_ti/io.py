@@ -37,6 +37,36 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
         raise
 
 
+def check_out_dir(path: str | os.PathLike, flag: str = "--out") -> Path:
+    """``path`` as a Path if it is a folder or does not exist yet (nothing is created); a
+    PicaError naming ``flag`` if it is a file or lies below one."""
+    from pica_ti.errors import PicaError
+
+    p = Path(path)
+    for q in (p, *p.parents):
+        if q.exists() and not q.is_dir():
+            raise PicaError(f"{flag}: {str(q)!r} is a file, expected a folder (or a path that does not exist yet)")
+        if q.exists():
+            break
+    return p
+
+
+@contextmanager
+def new_out_dir(path: str | os.PathLike):
+    """Create the folder ``path`` for a run's outputs; if the run fails (any exception) and the
+    folder did not exist before and is still empty, remove it again, so that a bad input
+    leaves nothing behind."""
+    p = Path(path)
+    existed = p.exists()
+    p.mkdir(parents=True, exist_ok=True)
+    try:
+        yield p
+    except BaseException:
+        if not existed and p.is_dir() and not any(p.iterdir()):
+            p.rmdir()
+        raise
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:

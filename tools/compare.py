@@ -23,7 +23,7 @@ def main(argv=None) -> int:
     from pica_ti.bench.compare import add_front_analysis, compare_scene, plot_speed_vs_error, report_markdown
     from pica_ti.bench.methods import COMPARE_DEFAULT as DEFAULT_METHODS
     from pica_ti.bench.methods import METHODS
-    from pica_ti.io import atomic_write_json, atomic_write_text
+    from pica_ti.io import atomic_write_json, atomic_write_text, check_out_dir
     from pica_ti.sim.scene import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -37,8 +37,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
     methods = [m.strip() for m in a.methods.split(",") if m.strip()]
-    out = Path(a.out)
     try:
+        out = check_out_dir(a.out)
         for m in methods:
             if m not in METHODS:
                 raise PicaError(f"--methods: unknown method {m!r} (expected one of {', '.join(METHODS)})")
@@ -47,6 +47,17 @@ def main(argv=None) -> int:
         if a.states < 1:
             raise PicaError(f"--states must be >= 1, got {a.states}")
         scenes = [load_scene(s) for s in a.scene]  # validate every scene before any work
+        named = {}
+        for sc in scenes:
+            if sc.name in named:
+                raise PicaError(f"--scene: {named[sc.name]} and {sc.file} are both named {sc.name!r}; the report "
+                                f"is keyed by scene name (rename one, or pass it once)")
+            named[sc.name] = sc.file
+        if a.checkpoint is not None and any(METHODS[m].stepper == "neural" for m in methods):
+            from pica_ti.nn.stepper import load_checkpoint
+
+            load_checkpoint(a.checkpoint)  # a bad file is an error before anything is written
+        check_out_dir(out / "scenes")
         (out / "scenes").mkdir(parents=True, exist_ok=True)
         opts = {"methods": methods, "frames": a.frames, "states": a.states, "checkpoint": a.checkpoint}
         reports = {}

@@ -12,6 +12,7 @@ DIR/heldout/VIEW_TTTT.png (render | truth | 4x error), DIR/avatar.pt and DIR/mes
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import sys
@@ -46,12 +47,17 @@ def main(argv=None) -> int:
     from pica_ti.errors import PicaError
     from pica_ti.avatar.fit import FitConfig, evaluate, fit, write_outputs
     from pica_ti.avatar.subject import load_subject
+    from pica_ti.io import check_out_dir, new_out_dir
 
     torch.set_num_threads(max(1, args.threads))
-    out = Path(args.out)
     try:
-        if args.minutes <= 0 or (args.iters is not None and args.iters < 1):
-            raise PicaError(f"--minutes must be > 0 and --iters >= 1, got {args.minutes} and {args.iters}")
+        out = check_out_dir(args.out)
+        if not math.isfinite(args.minutes) or args.minutes <= 0 or (args.iters is not None and args.iters < 1):
+            raise PicaError(f"--minutes must be a finite number > 0 and --iters >= 1, got {args.minutes} and {args.iters}")
+        if not math.isfinite(args.px_per_gaussian) or args.px_per_gaussian <= 0:
+            raise PicaError(f"--px-per-gaussian: expected a positive area in pixels^2, got {args.px_per_gaussian}")
+        if not math.isfinite(args.lambda_lpips) or args.lambda_lpips < 0:
+            raise PicaError(f"--lambda-lpips: expected a finite weight >= 0, got {args.lambda_lpips}")
         subject = load_subject(args.subject, frames=args.frames)
         train, hold = subject.split()
         cfg = FitConfig(minutes=args.minutes, iters=args.iters, seed=args.seed,
@@ -65,7 +71,8 @@ def main(argv=None) -> int:
         load0 = os.getloadavg()
         wall0 = time.time()
         try:
-            av, log = fit(subject, out, cfg, resume=args.resume, progress=not args.quiet)
+            with new_out_dir(out):  # a fit that fails before writing anything leaves no folder
+                av, log = fit(subject, out, cfg, resume=args.resume, progress=not args.quiet)
         except KeyboardInterrupt:
             print(f"interrupted: progress saved in {out / 'checkpoint.pt'}; run again with --resume", file=sys.stderr)
             return 130

@@ -48,11 +48,13 @@ def main(argv=None) -> int:
     from pica_ti.errors import PicaError
     from pica_ti.sim.scene import load_scene
     from pica_ti.avatar.synth import make_subject
+    from pica_ti.io import check_out_dir
 
     torch.set_num_threads(max(1, args.threads))
     try:
         if not 1 <= args.supersample <= 8:
             raise PicaError(f"--supersample: expected 1..8, got {args.supersample}")
+        check_out_dir(args.out)
         scene = load_scene(args.scene)
         meta = make_subject(scene, args.out, args.views, args.holdout, _size(args.size), args.frames,
                             args.supersample, resume=args.resume, progress=not args.quiet)

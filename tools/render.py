@@ -70,6 +70,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from pica_ti.errors import PicaError
+    from pica_ti.io import check_out_dir, new_out_dir
     from pica_ti.splat.sequence import render_sequence, sequence_cameras
 
     try:
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
             raise PicaError(f"--px-per-gaussian: expected a positive area, got {args.px_per_gaussian}")
         if args.fps is not None and not args.fps > 0:
             raise PicaError(f"--fps: expected a positive frame rate, got {args.fps}")
+        out = check_out_dir(args.out)
         sim = Path(args.sim_dir)
         xdmf, parts_json = sim / "meshes.xdmf", sim / "meshes.parts.json"
         for f in (xdmf, xdmf.with_suffix(".h5"), parts_json):
@@ -92,7 +94,12 @@ def main(argv=None) -> int:
             times, X, faces, part = read_xdmf_sequence(xdmf)
         except Exception as e:  # noqa: BLE001 - meshio/h5py raise many types
             raise PicaError(f"{xdmf}: could not be read ({type(e).__name__}: {e})") from None
-        names = json.loads(parts_json.read_text()).get("parts", [])
+        try:
+            names = json.loads(parts_json.read_text()).get("parts", [])
+            if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+                raise ValueError("'parts' is not a list of names")
+        except (ValueError, AttributeError) as e:  # JSONDecodeError is a ValueError
+            raise PicaError(f"{parts_json}: not a parts list written by tools/simulate.py ({e})") from None
         if len(names) == 0 or part.max() >= len(names):
             raise PicaError(f"{parts_json}: lists {len(names)} parts, the mesh uses {int(part.max()) + 1}")
         if not np.isfinite(X).all():
@@ -102,8 +109,9 @@ def main(argv=None) -> int:
             raise PicaError(f"--ply-frame: {args.ply_frame} is not a frame index in 0..{len(times) - 1}")
         cams = sequence_cameras(scene, X[0], size)
         fps = args.fps or scene.fps
-        render_sequence(X, faces, part, names, cams, frames, args.ply_frame, Path(args.out), fps,
-                        args.px_per_gaussian, progress=not args.quiet)
+        with new_out_dir(out):
+            render_sequence(X, faces, part, names, cams, frames, args.ply_frame, out, fps,
+                            args.px_per_gaussian, progress=not args.quiet)
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     from pica_ti.cloth.stepper import STEPPERS
     from pica_ti.errors import PicaError
     from pica_ti.sim.scene import load_scene
+    from pica_ti.io import check_out_dir
     from pica_ti.sim.rollout import run_scene, write_result
 
     try:
@@ -37,10 +38,8 @@ def main(argv=None) -> int:
             raise PicaError(f"--frames: expected a positive number of frames, got {args.frames}")
         if args.stepper is not None and args.stepper not in STEPPERS:
             raise PicaError(f"--stepper: unknown stepper {args.stepper!r} (expected one of {', '.join(sorted(STEPPERS))})")
+        out = check_out_dir(args.out)
         scene = load_scene(args.scene)
-        from pathlib import Path
-
-        out = Path(args.out)
         ckpt = out / ".checkpoint.pkl"
         if ckpt.exists() and not args.resume:
             ckpt.unlink()  # a fresh run unless --resume is asked for
@@ -56,7 +55,7 @@ def main(argv=None) -> int:
     m = res.metrics
     garments = ", ".join(f"{k} {v['vertices']} verts" for k, v in m["garments"].items()) or "no garments"
     print(f"{m['scene']}: {m['frames']} frames, stepper {m['stepper']}, {garments}, "
-          f"{m['ms_per_frame']:.2f} ms/frame, max speed {m['max_speed']:.2f} m/s, "
+          f"{'n/a' if m['ms_per_frame'] is None else format(m['ms_per_frame'], '.2f')} ms/frame, max speed {m['max_speed']:.2f} m/s, "
           f"penetration {100 * m['penetration_fraction_max']:.2f}%, stretch max {m['stretch_max']:.3f}, "
           f"NaN {'yes' if m['any_nan'] else 'no'} -> {args.out}")
     return 0

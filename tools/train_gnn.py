@@ -15,6 +15,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pica_ti.errors import PicaError  # noqa: E402
+from pica_ti.io import check_out_dir  # noqa: E402
 from pica_ti.nn.train import TrainConfig, train  # noqa: E402
 
 
@@ -56,6 +57,8 @@ def main(argv=None) -> int:
                       loss=a.loss, correct_clusters=a.correct_clusters, motion_jitter=a.motion_jitter,
                       correct_smooth=a.correct_smooth, correct_sweeps=a.correct_sweeps)
     try:
+        check_out_dir(a.out)
+        check_out_dir(a.pool, "--pool")
         tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name)
     except PicaError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -195,6 +195,7 @@ class NeuralStepper(Stepper):
         from pica_ti.cloth.classical import ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
+        self.checkpoint_path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
         self.dt_train = float(meta.get("dt", 1.0 / 30.0))
         self.contact = ContactSettings(**meta.get("contact", {}))
         check_substeps(self.name, substeps)

@@ -155,8 +155,14 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
     start = 1
     ckpt = Path(checkpoint) if checkpoint else None
     if ckpt is not None and ckpt.is_file():
-        with open(ckpt, "rb") as fh:
-            saved = pickle.load(fh)
+        try:
+            with open(ckpt, "rb") as fh:
+                saved = pickle.load(fh)
+            if not isinstance(saved, dict):
+                raise ValueError(f"holds a {type(saved).__name__}, not a checkpoint")
+        except Exception as exc:  # noqa: BLE001 - a truncated or foreign file, whatever pickle says
+            raise PicaError(f"{ckpt}: the checkpoint cannot be read ({type(exc).__name__}: {exc}); "
+                            f"delete it, or run without --resume") from None
         if saved.get("key") == key and "vel" in saved:
             states = [ClothState(x, v) for x, v in zip(saved["x"], saved["v"])]
             traj, per_frame, step_times = saved["traj"], json.loads(saved["per_frame"]), saved["step_times"]
@@ -226,8 +232,24 @@ class _Run:
                          "step_times": self.step_times}, fh)
 
 
-def _scene_key(scene: Scene, stepper: str, n: int) -> str:
-    return hashlib.sha256(Path(scene.file).read_bytes() + f"|{stepper}|{n}".encode()).hexdigest()
+def scene_inputs_key(scene: Scene, stepper: str, n: int, extra_files=()) -> str:
+    """A digest of everything a run of ``scene`` depends on: the scene file's bytes, the content
+    of every file it names (body mesh, garment meshes, motion file), ``extra_files`` (e.g. a
+    network checkpoint), the stepper, the frame count and the package version. A checkpoint
+    resumes only a run with the same key, so editing any input starts afresh."""
+    from pica_ti import __version__
+
+    h = hashlib.sha256()
+    files = [Path(scene.file), scene.body.get("mesh"), scene.motion.get("file"),
+             *(g.mesh for g in scene.garments), *extra_files]
+    for f in files:
+        if f is None:
+            h.update(b"|-")
+            continue
+        h.update(f"|{Path(f).name}|".encode())
+        h.update(Path(f).read_bytes() if Path(f).is_file() else b"<missing>")
+    h.update(f"|{stepper}|{n}|{__version__}".encode())
+    return h.hexdigest()
 
 
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
@@ -247,7 +269,15 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     elif stepper is not None:
         override = stepper
     setup = prepare(scene, n, override)
-    key = _scene_key(scene, stepper_name, setup.num_frames) if checkpoint else ""
+    key = ""
+    if checkpoint:
+        if stepper_obj is not None:
+            weights = [getattr(stepper_obj, "checkpoint_path", None)]
+        else:  # a neural garment runs the committed network
+            from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
+
+            weights = [DEFAULT_CHECKPOINT] if "neural" in setup.steppers else []
+        key = scene_inputs_key(scene, stepper_name, setup.num_frames, [w for w in weights if w])
     roll = rollout(stepper_obj, setup, progress=progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
                    key=key, desc=f"{scene.name} [{stepper_name}]")
     ckpt = Path(checkpoint) if checkpoint else None
@@ -261,11 +291,13 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
 def summarise_rollout(scene: Scene, stepper_name: str, setup: Setup, roll: Rollout) -> dict:
     """The metrics.json summary of a rollout: timing, health maxima, per garment and per frame."""
     n, step_times, per_frame, models = setup.num_frames, roll.step_times, roll.per_frame, setup.models
-    # the first step compiles Taichi kernels (or loads them from the cache): reported apart
-    timed = step_times[1:] if len(step_times) > 1 else step_times
+    # the first step compiles Taichi kernels (or loads them from the cache): reported apart, and
+    # a run of fewer than two steps after it has no timing to report (null)
+    timed = step_times[1:]
     summary = {"scene": scene.name, "frames": n, "stepper": stepper_name, "fps": scene.fps,
-               "ms_per_frame": 1000.0 * float(np.mean(timed)) if timed else 0.0,
-               "first_step_ms": 1000.0 * step_times[0] if step_times else 0.0}
+               "ms_per_frame": 1000.0 * float(np.mean(timed)) if timed else None,
+               "timed_steps": len(timed),
+               "first_step_ms": 1000.0 * step_times[0] if step_times else None}
     all_frames = [d for name in per_frame for d in per_frame[name]]
     summary.update(summarise(all_frames))
     summary["garments"] = {}

@@ -16,6 +16,26 @@ import yaml
 from pica_ti.errors import PicaError, SceneError
 
 _MISSING = object()
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's safe loader, refusing a mapping that repeats a key (yaml keeps the last one
+    silently: a second ``simulation:`` block would win unseen)."""
+
+
+def _unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
+    seen = {}
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (first at line {seen[key] + 1})", key_node.start_mark)
+        seen[key] = key_node.start_mark.line
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _unique_mapping)
+
 SCENE_DIR = Path(__file__).resolve().parent.parent / "scenes"
 
 
@@ -196,8 +216,9 @@ def _parse_cameras(r: _Reader, file: str) -> dict:
         g = _Reader(c.raw("ring"), file, "cameras.ring", ("count", "radius", "elevation", "target", "width",
                                                               "height", "fov"))
         tgt = g.raw("target", [0.0, 1.0, 0.0])
-        if not (isinstance(tgt, list) and len(tgt) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in tgt)):
-            raise g.err("target", f"expected a list of 3 numbers (metres), got {tgt!r}")
+        if not (isinstance(tgt, list) and len(tgt) == 3
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in tgt)):
+            raise g.err("target", f"expected a list of 3 finite numbers (metres), got {tgt!r}")
         return {"ring": dict(count=g.integer("count", 8, 1), radius=g.number("radius", 3.0, 0, True),
                              elevation=g.number("elevation", 1.0), target=tuple(float(x) for x in tgt),
                              width=g.integer("width", 256, 1), height=g.integer("height", 256, 1),
@@ -246,9 +267,12 @@ def load_scene(path: str | Path) -> Scene:
     if not p.is_file():
         raise SceneError(f"scene file {file!r} does not exist")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.load(p.read_text(), Loader=_UniqueKeyLoader)
     except yaml.YAMLError as e:
-        raise SceneError(f"{file}: not valid YAML ({e})") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f", line {mark.line + 1}" if mark is not None else ""
+        what = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise SceneError(f"{file}: not valid YAML{where}: {what}") from None
     base = p.resolve().parent
     top = _Reader(data, file, "", ("name", "description", "body", "garments", "motion", "simulation",
                                    "cameras", "output"))

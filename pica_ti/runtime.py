@@ -129,6 +129,11 @@ def init(arch: str | None = None, precision: str | None = None) -> RuntimeConfig
     return cfg
 
 
+def current() -> RuntimeConfig | None:
+    """The active configuration, or None before Taichi is initialised."""
+    return _current
+
+
 def ensure() -> RuntimeConfig:
     """Return the active configuration, initialising from the environment if needed."""
     return _current if _current is not None else init()

@@ -8,6 +8,55 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PICA_TI_ARCH", "cpu")
 
+#: a whole-run override of every test's precision (the splatter's other-precision child run)
+ENV_TEST_PRECISION = "PICA_TI_TEST_PRECISION"
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "f64: run this test with Taichi in float64 (gradient and parity checks); "
+                                       "every other test runs in float32, the precision users run")
+
+
+def test_precision(item) -> str:
+    """The precision ``item`` runs in: f64 when marked, else f32 (the tools' default)."""
+    forced = os.environ.get(ENV_TEST_PRECISION)
+    if forced:
+        return forced
+    return "f64" if item.get_closest_marker("f64") is not None else "f32"
+
+
+def pytest_collection_modifyitems(config, items):
+    # float32 tests first, then float64 ones: one re-initialisation of Taichi per run (stable
+    # within each group, so module order and fixtures are kept)
+    items.sort(key=lambda it: test_precision(it) == "f64")
+
+
+@pytest.fixture(autouse=True)
+def taichi_precision(request, monkeypatch):
+    """Initialise Taichi in the test's precision (see :func:`test_precision`) and hand it to
+    the tools a test starts (``PICA_TI_PRECISION``), so a test's precision never depends on
+    which other tests were collected."""
+    from pica_ti import runtime
+
+    prec = test_precision(request.node)
+    monkeypatch.setenv("PICA_TI_PRECISION", prec)
+    current = runtime.current()
+    if current is None or current.precision != prec:
+        if current is not None:
+            _drop_taichi_caches()
+        runtime.init(precision=prec)
+    yield prec
+
+
+def _drop_taichi_caches():
+    """Module-level caches holding Taichi buffers of the previous precision (dead after a
+    re-initialisation)."""
+    import sys as _sys
+
+    penalty = _sys.modules.get("pica_ti.avatar.penalty")
+    if penalty is not None:
+        penalty.COLLIDER_CACHE.clear()
+
 
 @pytest.fixture(scope="session")
 def body():

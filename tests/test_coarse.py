@@ -3,16 +3,14 @@ Galerkin matrix against Hessian-vector products of the Taichi kernels, a one-clu
 against the closed-form minimiser of a free fall, energy descent with contacts, the
 Jacobi smoother against a converged minimum, and the training gradient through the coarse
 step (envelope theorem) against finite differences."""
+
+
 import os
-
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
-
 import numpy as np
 import pytest
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-from pica_ti import runtime
 from pica_ti.mesh import topology as mesh_ops
 from pica_ti.cloth.model import ClothModel
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
@@ -23,7 +21,9 @@ from pica_ti.cloth.twogrid import (_GalerkinPlan, _smooth_steps, cluster_labels,
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
 
-F64 = runtime.ensure().precision == "f64"
+pytestmark = pytest.mark.f64  # gradient and parity checks to 1e-10
+
+F64 = os.environ.get("PICA_TI_TEST_PRECISION", "f64") == "f64"  # the precision pytestmark gives
 
 
 def wavy(n=9, size=0.3):

@@ -1,7 +1,5 @@
 """Tests of pica_ti.kernels.collision against independent numpy answers."""
-import os
 
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -13,6 +11,8 @@ from pica_ti.mesh.query import TriangleMeshQuery  # noqa: E402
 from pica_ti.avatar import penalty as penalty_mod  # noqa: E402
 from pica_ti.avatar.penalty import CollisionPenalty, collision_penalty  # noqa: E402
 from pica_ti.kernels.collision import BodyCollider, collision_energy  # noqa: E402
+
+pytestmark = pytest.mark.f64  # gradient and parity checks to 1e-10
 
 
 def _f64() -> bool:

@@ -1,20 +1,20 @@
 """The one energy: Taichi kernels against the dense torch reference, finite differences and
 an analytic spring; the torch Function's gradients by gradcheck."""
+
+
 import os
-
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
-
 import numpy as np
 import pytest
 import torch
 
-from pica_ti import runtime
 from pica_ti.cloth.model import ClothModel, dihedral_angles, hinges_of
 from pica_ti.cloth.energy import ContactSet, StepInputs, TERMS, energy_terms_torch, material_params
 from pica_ti.cloth.material import Material
 from pica_ti.kernels.energy import ClothKernels, IncrementalPotential
 
-F64 = runtime.ensure().precision == "f64"
+pytestmark = pytest.mark.f64  # gradient and parity checks to 1e-10
+
+F64 = os.environ.get("PICA_TI_TEST_PRECISION", "f64") == "f64"  # the precision pytestmark gives
 RTOL = 1e-10 if F64 else 2e-4
 
 

@@ -6,9 +6,7 @@ h = 1e-6 m and requires |analytic - FD| <= 1e-5 x max|FD| + 1e-4 |FD| per coordi
 kernel-vs-reference vertex gradient is held to the test_splat tolerances of the session's
 precision.
 """
-import os
 
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
 
 import math
 
@@ -25,6 +23,8 @@ from pica_ti.splat.gaussians import (K_MAX, PLY_FIELDS, SH_C0, MeshGaussians, an
                                mesh_gaussians, read_3dgs_ply, rotmat_to_quat, write_3dgs_ply)
 from pica_ti.splat.render import render
 from pica_ti.splat.reference import quat_to_rotmat_reference, render_reference
+
+pytestmark = pytest.mark.f64  # gradient and parity checks to 1e-10
 
 DT = torch.float64
 EQUI = np.array([[0.0, 0.0], [1.0, 0.0], [0.5, math.sqrt(3) / 2]])

@@ -4,7 +4,6 @@ One second each (the 15 fps case: its 23 frames), the spin its full 1.5 s."""
 import math
 import os
 
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
 
 from pathlib import Path
 

@@ -1,9 +1,8 @@
 """Classical steppers against analytic cases, an independent static minimiser, each other,
 and the expected convergence order."""
+
+
 import os
-
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
-
 import numpy as np
 import pytest
 import torch
@@ -16,7 +15,7 @@ from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs, energy_terms_t
 from pica_ti.errors import PicaError
 from pica_ti.cloth.material import Material
 
-F64 = runtime.ensure().precision == "f64"
+F64 = os.environ.get("PICA_TI_TEST_PRECISION", "f32") == "f64"  # float32 unless a run forces f64
 NOBODY = BodyFrame(np.zeros((3, 3)), np.zeros((0, 3), np.int64), torch.eye(4, dtype=torch.float64)[None])
 
 
@@ -97,6 +96,7 @@ def static_reference(m, x0):
     return x
 
 
+@pytest.mark.f64  # a static solve converged to 1e-10 m (dt = 1e3 s) is beyond float32
 def test_hanging_sheet_sags_to_the_static_solution_and_pins_stay_exact():
     v, f, idx = sheet(9)
     top = idx[:, 0]

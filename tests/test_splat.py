@@ -12,7 +12,6 @@ the parity tests again in a subprocess with the other precision, so both are cov
 """
 import os
 
-os.environ.setdefault("PICA_TI_PRECISION", "f64")
 
 import math
 import subprocess
@@ -29,6 +28,8 @@ from pica_ti.errors import PicaError
 from pica_ti.kernels import splat as K
 from pica_ti.splat.render import render
 from pica_ti.splat.reference import project_reference, quat_to_rotmat_reference, render_reference
+
+pytestmark = pytest.mark.f64  # gradient and parity checks to 1e-10
 
 DT = torch.float64
 FIELDS = ("colour", "alpha", "label", "depth")
@@ -462,7 +463,7 @@ def test_parity_in_the_other_precision():
     if os.environ.get("PICA_SPLAT_CHILD"):
         pytest.skip("already the other-precision run")
     other = "f32" if precision() == "f64" else "f64"
-    env = dict(os.environ, PICA_TI_PRECISION=other, PICA_SPLAT_CHILD="1")
+    env = dict(os.environ, PICA_TI_PRECISION=other, PICA_TI_TEST_PRECISION=other, PICA_SPLAT_CHILD="1")
     root = Path(__file__).resolve().parent.parent
     r = subprocess.run([sys.executable, "-m", "pytest", "-x", "-p", "no:cacheprovider", "-o", "addopts=",
                         str(Path(__file__)), "-k", "forward_matches or gradients_match or edge_cases or empty_tiles"],

@@ -1,11 +1,15 @@
-"""tools/compare.py on a tiny scene: report files, the reference's own error is zero, the
-classical default is close to it, skinning alone is not, and a rerun resumes."""
+"""tools/compare.py on a tiny scene: report files, the reference's own rollout error is zero
+and every other method's is not, the one-step errors and the rollout errors agree with an
+independent recomputation from the reference's rollout, the classical default is close to it,
+skinning alone is not, the front analysis puts a slower and worse row behind the classical
+settings, and a rerun resumes."""
 import json
 import subprocess
 import sys
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,7 +45,17 @@ def test_report_contents(report):
     for m in ("reference", "classical", "neural", "skinned"):
         assert keys <= set(r[m]), m
         assert r[m]["any_nan"] is False
+    # the reference's rollout against itself is exactly zero; every other method's rollout
+    # differs from it, skinning alone the most (measured: classical 0.77 mm, neural 11.1 mm,
+    # skinned 16.6 mm after 4 frames: 21 times classical's)
     assert r["reference"]["rollout_err_mm"] == 0.0
+    for m in ("classical", "neural", "skinned"):
+        assert r[m]["rollout_err_mm"] > 0.0, m
+    assert r["skinned"]["rollout_err_mm"] > 10 * r["classical"]["rollout_err_mm"]
+    # the reference's one-step figures are fills (compare_scene does not step it against
+    # itself: zero states); every other method was measured on the two sampled states
+    assert r["reference"]["states"] == 0
+    assert all(r[m]["states"] == 2 for m in ("classical", "neural", "skinned"))
     # the default classical setting is within a millimetre of the converged step and leaves
     # almost none of its energy decrease undone; skinning alone leaves most of it
     assert r["classical"]["step_err_mean_mm"] < 1.0
@@ -52,9 +66,74 @@ def test_report_contents(report):
     assert all(f"| {m} |" in md for m in ("reference", "classical", "neural", "skinned"))
     for m in ("reference", "classical", "neural", "skinned"):  # the front analysis is in the report
         assert {"within_limits", "dominated_by", "dominated_by_within_limits"} <= set(r[m]), m
-    assert r["reference"]["dominated_by"] == []  # nothing is more accurate than the reference
+    # the front analysis of this report: a row made slower and less accurate than every
+    # classical setting in it (reference and classical) is behind all of them, and behind
+    # those within the limits; and every row's written fields are the brute-force reading
+    from pica_ti.bench.compare import front_analysis, within_limits
+    from pica_ti.bench.methods import classical_methods
+
+    classical = sorted(k for k in r if k in classical_methods())
+    assert classical == ["classical", "reference"]
+    slow = dict(r["neural"], ms_per_frame=2.0 * max(r[c]["ms_per_frame"] for c in classical),
+                step_err_mean_mm=2.0 * max(r[c]["step_err_mean_mm"] for c in classical) + 1.0)
+    fa = front_analysis({**r, "slow": slow})
+    assert sorted(fa["slow"]["dominated_by"]) == classical
+    assert sorted(fa["slow"]["dominated_by_within_limits"]) == [c for c in classical if within_limits(r[c])]
+    point = {k: (q["ms_per_frame"], q["step_err_mean_mm"]) for k, q in r.items() if not k.startswith("_")}
+    for name, q in r.items():
+        if name.startswith("_"):
+            continue
+        brute = sorted(c for c in classical if c != name and point[c] != point[name]
+                       and point[c][0] <= point[name][0] and point[c][1] <= point[name][1])
+        assert sorted(q["dominated_by"]) == brute, name
+        assert q["within_limits"] == within_limits(q), name
     png = (d / "out" / "speed_vs_error.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+
+
+def test_errors_match_an_independent_recomputation(report):
+    """The report's one-step errors (mean, max, energy gap) and rollout errors, recomputed
+    here from the reference's rollout with the steppers called directly: one step of each
+    method and of the reference from the same sampled states (frames 1 and 3: --states 2 over
+    5 frames), velocities as backward differences. Measured: bit-identical to the report."""
+    from pica_ti.bench.methods import make_method
+    from pica_ti.cloth.model import ClothState
+    from pica_ti.sim.rollout import prepare, rollout
+    from pica_ti.sim.scene import load_scene
+
+    d, rep = report
+    r = rep["scenes"]["tiny"]
+    scene = load_scene(d / "tiny.yaml")
+    setup = prepare(scene, 5, stepper="classical")
+    (model,) = setup.models
+    X = rollout(make_method("reference", scene.substeps), setup).x[model.name]
+    dt = setup.dt
+    ref = make_method("reference", 1)
+    for name in ("classical", "neural", "skinned"):
+        method = make_method(name, 1)
+        means, maxes, gaps = [], [], []
+        for t in (1, 3):
+            x_t, v_t = X[t], (X[t] - X[t - 1]) / dt
+            b0, b1 = setup.frames[t], setup.frames[t + 1]
+            x_ref = ref.step(model, ClothState(x_t.copy(), v_t.copy()), b0, b1, dt).x
+            inputs = ref.last_inputs
+            x = method.step(model, ClothState(x_t.copy(), v_t.copy()), b0, b1, dt).x
+            err = np.linalg.norm(x - x_ref, axis=1) * 1000.0
+            means.append(err.mean())
+            maxes.append(err.max())
+            K = ref.kernels_for(model, b0)
+            K.set_inputs(inputs)
+            guess = x_t + dt * v_t
+            guess[model.pinned] = model.skinned(b1.transforms)[model.pinned]
+            gaps.append((K.energy(x) - K.energy(x_ref)) / (K.energy(guess) - K.energy(x_ref)))
+        assert r[name]["step_err_mean_mm"] == pytest.approx(np.mean(means), rel=1e-6, abs=1e-9), name
+        assert r[name]["step_err_max_mm"] == pytest.approx(np.max(maxes), rel=1e-6, abs=1e-9), name
+        assert r[name]["energy_gap"] == pytest.approx(np.mean(gaps), rel=1e-6, abs=1e-9), name
+    # rollout errors: mean vertex distance to the reference at the last frame
+    for name in ("classical", "skinned"):
+        Y = rollout(make_method(name, scene.substeps), setup).x[model.name]
+        err = np.linalg.norm(Y[-1] - X[-1], axis=1).mean() * 1000.0
+        assert r[name]["rollout_err_mm"] == pytest.approx(err, rel=1e-6, abs=1e-9), name
 
 
 def test_rerun_reuses_finished_scenes(report):

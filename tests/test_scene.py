@@ -14,10 +14,88 @@ ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = sorted(SCENE_DIR.glob("*.yaml")) + sorted((SCENE_DIR / "hard").glob("*.yaml"))
 
 
-@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
-def test_shipped_scenes_load(path):
+def check_declared(path, build_garments=False):
+    """What the scene file declares (read here with yaml alone, the schema's defaults spelt
+    out) against the loaded scene and the objects it builds: name; fps, frames, stepper and
+    substeps; garment count, names, templates, params, meshes and materials (and, with
+    ``build_garments``, the built garments'); the built motion against ``make_motion`` of
+    the declared name, speed and parameters at the declared fps and frames; the built
+    cameras: count and, for a ring, size, focal length, radius and height."""
+    import math
+
+    from pica_ti.body.motion import make_motion
+
+    d = yaml.safe_load(Path(path).read_text())
     s = load_scene(path)
-    assert s.frames >= 1 and s.fps > 0
+    assert s.name == d.get("name", Path(path).stem)
+    sim = d.get("simulation") or {}
+    fps, frames = sim.get("fps", 30), sim.get("frames", 60)
+    assert (s.fps, s.frames, s.stepper, s.substeps) == (fps, frames, sim.get("stepper", "skinned"),
+                                                       sim.get("substeps", "auto"))
+    gd = d.get("garments") or []
+    names = [g.get("name", g.get("template", f"garment{i}")) for i, g in enumerate(gd)]
+    assert [g.name for g in s.garments] == names
+    assert [g.template for g in s.garments] == [g.get("template") for g in gd]
+    for spec, g in zip(s.garments, gd):
+        assert spec.params == g.get("params", {}), spec.name
+        assert spec.mesh == (None if "mesh" not in g else Path(path).resolve().parent / g["mesh"]), spec.name
+        assert {k: getattr(spec.material, k) for k in g["material"]} == g["material"], spec.name
+    md = d.get("motion") or {"name": "rest"}
+    speed, params = md.get("speed", 1.0), md.get("params", {})
+    assert (s.motion["name"], s.motion["speed"], s.motion["params"]) == (md["name"], speed, params)
+    mo = s.build_motion()
+    assert (mo.frames, mo.fps) == (frames, fps)
+    want = make_motion(md["name"], frames=frames, fps=fps, speed=speed, bone_names=s.build_body().bone_names, **params)
+    assert np.array_equal(mo.rotvec, want.rotvec) and np.array_equal(mo.root_translation, want.root_translation)
+    cd = d.get("cameras") or {}
+    cams = s.build_cameras()
+    if "ring" in cd:
+        ring = cd["ring"]
+        assert len(cams) == ring.get("count", 8)
+        target = np.asarray(ring.get("target", [0.0, 1.0, 0.0]))
+        for c in cams:
+            assert (c.width, c.height) == (ring.get("width", 256), ring.get("height", 256))
+            assert c.K[1, 1] == pytest.approx(0.5 * c.height / math.tan(math.radians(ring.get("fov", 40.0)) / 2))
+            assert np.hypot(*(c.center - target)[[0, 2]]) == pytest.approx(ring.get("radius", 3.0))
+            assert c.center[1] == pytest.approx(ring.get("elevation", 1.0))
+    else:
+        views = cd.get("views", [])
+        assert len(cams) == len(views)
+        for c, v in zip(cams, views):
+            assert np.array_equal(c.K, v["K"]) and np.array_equal(c.R, v["R"]) and np.array_equal(c.t, v["t"])
+            assert (c.width, c.height) == (v["width"], v["height"])
+    if build_garments:
+        built = s.build_garments()
+        assert [g.name for g in built] == names
+        assert [g.template for g in built] == [g.get("template", "mesh") for g in gd]
+        for b, g in zip(built, gd):
+            assert {k: getattr(b.material, k) for k in g["material"]} == g["material"], b.name
+            assert b.edge_length == g.get("params", {}).get("edge_length", b.edge_length), b.name
+    return s
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.stem)
+def test_shipped_scenes_build_what_they_declare(path):
+    check_declared(path)
+
+
+def test_declared_values_reach_the_built_objects(tmp_path):
+    """A scene whose every value differs from the schema's defaults (two garments, one of
+    them unnamed; a spin at speed 1.7 and rate 2; 24 fps; two explicit camera views; classical
+    with 2 substeps), garments built too: the shipped scenes all have speed 1 and either a
+    ring or no cameras."""
+    mat = {"density": 0.25, "stretch": 45.0, "shear": 9.0, "bending": 3.0e-6, "damping": 0.004, "friction": 0.45}
+    view = {"K": [[100.0, 0.0, 32.0], [0.0, 100.0, 24.0], [0.0, 0.0, 1.0]],
+            "R": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "width": 64, "height": 48}
+    doc = {"name": "varied", "body": {"model": "anny", "topology": "notoes_collapse10pc"},
+           "garments": [{"template": "skirt", "params": {"length": 0.3, "edge_length": 0.06}, "material": mat},
+                        {"name": "over", "template": "dress", "params": {"edge_length": 0.07},
+                         "material": dict(mat, density=0.15)}],
+           "motion": {"name": "spin", "speed": 1.7, "params": {"rate": 2.0}},
+           "simulation": {"fps": 24, "frames": 7, "stepper": "classical", "substeps": 2},
+           "cameras": {"views": [dict(view, t=[0.0, -1.0, 3.0]), dict(view, t=[0.1, -0.9, 2.5])]}}
+    s = check_declared(write(tmp_path, doc), build_garments=True)
+    assert [g.name for g in s.garments] == ["skirt", "over"] and len(s.build_cameras()) == 2
 
 
 def test_default_by_name():

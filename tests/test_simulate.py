@@ -74,10 +74,52 @@ def test_metrics_match_an_independent_recomputation(default_run):
     assert m["stretch_max"] == pytest.approx(stretch, rel=1e-4)
     speed = (np.linalg.norm(np.diff(cloth, axis=0), axis=2).max()) * 30.0
     assert m["max_speed"] == pytest.approx(speed, rel=1e-4)
-    # penetration: brute-force ray-parity inside test against the body at each frame
-    inside = [ray_parity_inside(cloth[k], X[k, :nb], F[part == 0]).mean() for k in (0, len(X) - 1)]
-    assert m["per_frame"][0]["penetration_fraction"] == pytest.approx(inside[0], abs=2e-3)
-    assert m["per_frame"][-1]["penetration_fraction"] == pytest.approx(inside[1], abs=2e-3)
+    # this run never penetrates (the skinned skirt stays outside in its first 6 frames), so
+    # penetration is checked on one that does: test_penetration_matches_an_independent_count
+
+
+#: pants_walk's pants on a squat at 3x speed, skinned: LBS drives the pants' seat and thighs
+#: into the body (measured: 0 vertices inside at frames 0-3, then 4, 10, 29, 35, 46 of 746 at
+#: frames 4-8, 6.2% at the last), and the two counts agree exactly. Stopped at frame 8: from
+#: frame 10 on two body faces (313 and 815, one per leg) turn inside out under LBS, the body
+#: mesh folds, and there the signed distance pica_ti counts by (pseudo-normals, exact only for
+#: a manifold surface that does not fold) and a ray parity disagree: 64 against 60 of 746
+#: vertices at frame 11, where a winding number agrees with the ray parity
+SQUAT = {"name": "pants_squat", "body": {"model": "anny", "topology": "notoes_collapse10pc"},
+         "garments": [{"name": "pants", "template": "pants", "params": {"ease": 0.015, "edge_length": 0.03},
+                       "material": {"density": 0.3, "stretch": 80.0, "shear": 15.0, "bending": 5.0e-6,
+                                    "damping": 0.005, "friction": 0.6}}],
+         "motion": {"name": "squat", "speed": 3.0}, "simulation": {"fps": 30, "frames": 9, "stepper": "skinned"}}
+
+
+@pytest.fixture(scope="module")
+def penetrating_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("squat")
+    (d / "squat.yaml").write_text(yaml.safe_dump(SQUAT))
+    r = run(d / "squat.yaml", "--out", d / "out")
+    assert r.returncode == 0, r.stderr
+    return d / "out"
+
+
+def test_penetration_matches_an_independent_count(penetrating_run):
+    """Per frame, the reported share of cloth vertices inside the body equals a brute-force
+    ray-parity count over the written meshes, vertex for vertex, on a run where it is not zero."""
+    out = penetrating_run
+    m = json.loads((out / "metrics.json").read_text())
+    t, X, F, part = read_xdmf_sequence(out / "meshes.xdmf")
+    assert json.loads((out / "meshes.parts.json").read_text())["parts"] == ["body", "pants"]
+    nb = F[part == 0].max() + 1
+    fb = F[part == 0]
+    cloth = X[:, nb:]
+    assert len(X) == m["frames"] == 9
+    inside = np.array([ray_parity_inside(cloth[k], X[k, :nb], fb).mean() for k in range(len(X))])
+    reported = np.array([f["penetration_fraction"] for f in m["per_frame"]])
+    one = 1.0 / cloth.shape[1]  # one vertex
+    assert inside.max() > 0.05  # it does penetrate: 46 of 746 vertices (6.2%) at the last frame
+    assert inside[0] == 0.0
+    assert reported == pytest.approx(inside, abs=0.5 * one)
+    assert m["penetration_fraction_max"] == pytest.approx(inside.max(), abs=0.5 * one)
+    assert m["garments"]["pants"]["penetration_fraction_max"] == pytest.approx(inside.max(), abs=0.5 * one)
 
 
 def test_scene_without_garments_allocates_no_cloth(tmp_path):

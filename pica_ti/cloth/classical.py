@@ -103,6 +103,9 @@ class ImplicitEulerStepper(Stepper):
         self.report = rep
         return x
 
+    def contacts_for(self, model: ClothModel, body: BodyFrame) -> BodyContacts:
+        return self.cache.get(model, body)[1]
+
     def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
         if self.substeps == "auto":
             return self.auto_substeps(model, frame.target_now, frame.target_next)
@@ -284,6 +287,9 @@ class SymplecticEulerStepper(Stepper):
         c = math.sqrt(max(mat.stretch, mat.shear) * 2.0 / mat.density)
         out = {"omega_max": math.sqrt(omega2), "dt_max": dt_max, "dt_cfl": float(model.rest_lengths.min() / c)}
         return out
+
+    def contacts_for(self, model: ClothModel, body: BodyFrame) -> BodyContacts:
+        return self.cache.get(model, body)[1]
 
     def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
         if self.substeps != "auto":

@@ -82,6 +82,21 @@ class BodyContacts:
 
             self.collider = BodyCollider(faces, self.num_body_vertices)
 
+    def state(self) -> dict:
+        """What the tracker learned during a run (the grown proxy), for a checkpoint."""
+        return {"in_proxy": None if self.in_proxy is None else self.in_proxy.copy(), "grown": self.grown}
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`state` of an interrupted run (the collider is rebuilt on the
+        same faces, so a resumed run queries exactly what the uninterrupted one does)."""
+        mask = state["in_proxy"]
+        if (mask is None) != (self.in_proxy is None) or (mask is not None and mask.shape != self.in_proxy.shape):
+            return  # another proxy layout: keep this run's own
+        self.grown = int(state["grown"])
+        if mask is not None and not np.array_equal(mask, self.in_proxy):
+            self.in_proxy = mask.copy()
+            self.rebuild()
+
     def grow(self, x: np.ndarray, body: np.ndarray, radius: float) -> None:
         """Add the faces of uncovered body vertices near the cloth x (N,3) to the proxy."""
         out = self.uncovered

@@ -107,6 +107,22 @@ class Stepper:
         """Positions and velocities (N,3) after one substep from x (m), v (m/s)."""
         raise NotImplementedError
 
+    def contacts_for(self, model: ClothModel, body: BodyFrame):
+        """The garment's body contact tracker, or None for a stepper without one."""
+        return None
+
+    def run_state(self, model: ClothModel, body: BodyFrame) -> dict:
+        """What this stepper learned about ``model`` during a run and must carry across a
+        checkpoint for a resumed run to equal an uninterrupted one (the grown collision proxy)."""
+        c = self.contacts_for(model, body)
+        return {} if c is None else {"contacts": c.state()}
+
+    def restore_run_state(self, model: ClothModel, body: BodyFrame, state: dict) -> None:
+        """Continue from :meth:`run_state` of an interrupted run."""
+        c = self.contacts_for(model, body)
+        if c is not None and "contacts" in state:
+            c.restore(state["contacts"])
+
     def step(self, model: ClothModel, state: ClothState, body_now: BodyFrame, body_next: BodyFrame,
              dt: float) -> ClothState:
         """The state after one frame of ``dt`` seconds, the body moving from ``body_now`` to

@@ -234,6 +234,9 @@ class NeuralStepper(Stepper):
                           + " (the network extrapolates there)", stacklevel=5)
         return data
 
+    def contacts_for(self, model: ClothModel, body: BodyFrame):
+        return self.cache_for(model, body).contacts
+
     def substeps_for(self, model: ClothModel, frame: FrameMotion) -> int:
         dt = frame.dt
         n = max(1, round(dt / self.dt_train)) if self.substeps == "auto" else self.substeps

@@ -168,6 +168,8 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
             traj, per_frame, step_times = saved["traj"], json.loads(saved["per_frame"]), saved["step_times"]
             vel = saved["vel"]
             start = saved["t"] + 1
+            for m, st, rs in zip(models, per_garment, saved.get("run_state", [{}] * len(models))):
+                st.restore_run_state(m, setup.frames[0], rs)
     if on_frame is not None and start == 1:
         on_frame(0, states)
     bar = tqdm(range(start, n), desc=desc or setup.name, unit="frame", disable=not progress or n < 2,
@@ -229,6 +231,8 @@ class _Run:
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             pickle.dump({"key": key, "t": t, "x": [s.x for s in self.states], "v": [s.v for s in self.states],
                          "traj": self.traj, "vel": self.vel, "per_frame": json.dumps(self.per_frame),
+                         "run_state": [st.run_state(m, self.setup.frames[0])
+                                       for m, st in zip(self.setup.models, self.steppers)],
                          "step_times": self.step_times}, fh)
 
 

@@ -1,0 +1,84 @@
+"""Interrupting tools/simulate.py from outside: Ctrl-C (SIGINT) at a seeded random moment after
+its first checkpoint exits 130 and keeps the frames done; --resume then ends where an
+uninterrupted run ends (1e-6 m, the promise of docs/tools.md). SIGKILL at a random moment
+leaves the last checkpoint readable (checkpoints are written under a temporary name and
+moved into place), and a resume from it again ends where the uninterrupted run does."""
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pica_ti.io import read_xdmf_sequence
+
+ROOT = Path(__file__).resolve().parent.parent
+FRAMES = 24  # checkpoints at frames 10 and 20
+
+
+def _cmd(out, *extra):
+    return [sys.executable, str(ROOT / "tools" / "simulate.py"), "default", "--out", str(out), "--frames", str(FRAMES),
+            "--stepper", "classical", "--quiet", *extra]
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("full") / "out"
+    r = subprocess.run(_cmd(out), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return read_xdmf_sequence(out / "meshes.xdmf")[1]
+
+
+def _start_and_signal(out, sig, delay):
+    """Start a run, wait for its first checkpoint, wait ``delay`` s more, send ``sig``."""
+    p = subprocess.Popen(_cmd(out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ckpt = out / ".checkpoint.pkl"
+    t0 = time.time()
+    while not ckpt.exists() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.02)
+    time.sleep(delay)
+    if p.poll() is None:
+        p.send_signal(sig)
+    _, err = p.communicate(timeout=300)
+    return p.returncode, err
+
+
+@pytest.mark.parametrize("seed", [0])
+def test_sigint_then_resume_equals_an_uninterrupted_run(uninterrupted, tmp_path, seed):
+    out = tmp_path / "out"
+    delay = float(np.random.default_rng(seed).uniform(0.0, 2.0))
+    rc, err = _start_and_signal(out, signal.SIGINT, delay)
+    if rc == 0:
+        pytest.skip(f"the run finished within {delay:.2f} s of its first checkpoint: nothing was interrupted")
+    assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)
+    with open(out / ".checkpoint.pkl", "rb") as fh:
+        assert pickle.load(fh)["t"] >= 10
+    assert not (out / "meshes.xdmf").exists()  # a stopped run writes no results
+    r = subprocess.run(_cmd(out, "--resume"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    X = read_xdmf_sequence(out / "meshes.xdmf")[1]
+    assert X.shape == uninterrupted.shape
+    np.testing.assert_allclose(X, uninterrupted, atol=1e-6, rtol=0)
+    assert not (out / ".checkpoint.pkl").exists()
+
+
+def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
+    out = tmp_path / "out"
+    delay = float(np.random.default_rng(5).uniform(0.0, 2.0))
+    rc, _ = _start_and_signal(out, signal.SIGKILL, delay)
+    if rc == 0:
+        pytest.skip("the run finished before the kill")
+    assert rc == -signal.SIGKILL
+    with open(out / ".checkpoint.pkl", "rb") as fh:
+        saved = pickle.load(fh)  # never a half-written file
+    assert saved["t"] in (10, 20)
+    leftovers = [p.name for p in out.iterdir() if p.name != ".checkpoint.pkl"]
+    assert all(n.startswith(".checkpoint.pkl.") and n.endswith(".tmp") for n in leftovers), leftovers
+    r = subprocess.run(_cmd(out, "--resume"), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
+    assert os.environ.get("PICA_TI_PRECISION") == "f32"  # the precision users run

@@ -3,6 +3,7 @@ its first checkpoint exits 130 and keeps the frames done; --resume then ends whe
 uninterrupted run ends (1e-6 m, the promise of docs/tools.md). SIGKILL at a random moment
 leaves the last checkpoint readable (checkpoints are written under a temporary name and
 moved into place), and a resume from it again ends where the uninterrupted run does."""
+import json
 import os
 import pickle
 import signal
@@ -82,3 +83,86 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     assert r.returncode == 0, r.stderr
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
     assert os.environ.get("PICA_TI_PRECISION") == "f32"  # the precision users run
+
+
+def _sigint_after(cmd, delay):
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while p.poll() is None and time.time() - t0 < delay:
+        time.sleep(0.02)
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=600)
+    return p.returncode, err
+
+
+def test_make_subject_sigint_then_resume_gives_the_same_files(tmp_path):
+    """A tiny subject (3 views, 3 frames, 48x40) stopped by Ctrl-C at a seeded moment and resumed
+    has the same files, with byte-identical images, masks, labels, cameras and poses."""
+    base = [sys.executable, str(ROOT / "tools" / "make_subject.py"), "default", "--views", "3", "--holdout", "1",
+            "--size", "48x40", "--frames", "3", "--quiet"]
+    full = tmp_path / "full"
+    r = subprocess.run(base + ["--out", str(full)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    part = tmp_path / "part"
+    delay = float(np.random.default_rng(3).uniform(6.0, 12.0))
+    rc, err = _sigint_after(base + ["--out", str(part)], delay)
+    if rc == 0:
+        pytest.skip(f"make_subject finished within {delay:.1f} s: nothing was interrupted")
+    assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)
+    r = subprocess.run(base + ["--out", str(part), "--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    files = sorted(p.relative_to(full) for p in full.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(part) for p in part.rglob("*") if p.is_file())
+    for f in files:
+        if f.suffix == ".png" or f.name in ("cameras.json", "poses.npz", "canonical.npz"):
+            assert (full / f).read_bytes() == (part / f).read_bytes(), f
+
+
+def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends(tiny_subject, tmp_path):
+    import torch
+
+    base = [sys.executable, str(ROOT / "tools" / "fit.py"), str(tiny_subject), "--iters", "40", "--quiet"]
+    r = subprocess.run(base + ["--out", str(tmp_path / "full")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    part = tmp_path / "part"
+    delay = float(np.random.default_rng(4).uniform(8.0, 14.0))
+    rc, err = _sigint_after(base + ["--out", str(part)], delay)
+    if rc == 0:
+        pytest.skip(f"the fit finished within {delay:.1f} s: nothing was interrupted")
+    assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)
+    done = torch.load(part / "checkpoint.pt", weights_only=False)["iteration"]
+    r = subprocess.run(base + ["--out", str(part), "--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    a = torch.load(tmp_path / "full" / "avatar.pt", weights_only=False)
+    b = torch.load(part / "avatar.pt", weights_only=False)
+    sa, sb = a["state"], b["state"]
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa), f"interrupted at step {done}"
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (tmp_path / "full", part))
+    assert ma["psnr"] == mb["psnr"] and ma["iterations"] == mb["iterations"] == 40
+
+
+def test_ctrl_c_is_held_until_the_step_boundary():
+    """The mechanism behind the exact resumes: a SIGINT inside a step surfaces at the next
+    check, a second one at once; the handler is restored afterwards."""
+    from pica_ti.interrupt import StepBoundaries
+
+    before = signal.getsignal(signal.SIGINT)
+    done = []
+    with pytest.raises(KeyboardInterrupt):
+        with StepBoundaries() as check:
+            for step in range(3):
+                check()
+                os.kill(os.getpid(), signal.SIGINT)  # arrives in the middle of step `step`
+                done.append(step)  # the step still completes
+    assert done == [0]
+    assert signal.getsignal(signal.SIGINT) is before
+    with pytest.raises(KeyboardInterrupt):
+        with StepBoundaries():
+            os.kill(os.getpid(), signal.SIGINT)
+            try:
+                os.kill(os.getpid(), signal.SIGINT)  # insisting: raises here
+            except KeyboardInterrupt:
+                done.append("second")
+                raise
+    assert done == [0, "second"]

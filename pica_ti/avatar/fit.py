@@ -19,6 +19,7 @@ from tqdm import tqdm
 
 from pica_ti.avatar.model import Avatar, AvatarConfig, build_avatar
 from pica_ti.errors import PicaError
+from pica_ti.interrupt import StepBoundaries
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.penalty import collision_penalty
 from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, load_perceptual, mse, normal_consistency,
@@ -168,36 +169,38 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
     last_ckpt = time.perf_counter()
     run = {}
     try:
-        while not done():
-            t0 = time.perf_counter()
-            frac = min(1.0, max(elapsed / budget if budget > 0 else 0.0,
-                                it / cfg.iters if cfg.iters else 0.0))
-            for g, lr in zip(opt.param_groups, base_lr):
-                g["lr"] = lr * cfg.lr_final ** frac
-            t = int(rng.integers(subject.frames))
-            v = int(train[rng.integers(len(train))])
-            L = step_losses(av, subject, t, v, cfg, lpips_net)
-            opt.zero_grad(set_to_none=True)
-            L["total"].backward()
-            opt.step()
-            it += 1
-            dt = time.perf_counter() - t0
-            elapsed += dt
-            for k, x in L.items():
-                run[k] = run.get(k, 0.0) + float(x.detach())
-            if it % log_every == 0:
-                rec = {k: x / log_every for k, x in run.items()}
-                rec.update(iteration=it, seconds=round(elapsed, 2),
-                           psnr_train=round(-10 * math.log10(max(rec["mse"], 1e-12)), 3))
-                history.append(rec)
-                run = {}
-                bar.set_postfix(it=it, loss=f"{rec['total']:.4g}", psnr=f"{rec['psnr_train']:.2f}")
-            bar.update(1 if cfg.iters is not None else int(elapsed) - bar.n)
-            if on_step is not None:
-                on_step(it)
-            if time.perf_counter() - last_ckpt > cfg.checkpoint_s:
-                save()
-                last_ckpt = time.perf_counter()
+        with StepBoundaries() as at_boundary:
+            while not done():
+                at_boundary()  # a Ctrl-C stops here, between steps, so the checkpoint resumes exactly
+                t0 = time.perf_counter()
+                frac = min(1.0, max(elapsed / budget if budget > 0 else 0.0,
+                                    it / cfg.iters if cfg.iters else 0.0))
+                for g, lr in zip(opt.param_groups, base_lr):
+                    g["lr"] = lr * cfg.lr_final ** frac
+                t = int(rng.integers(subject.frames))
+                v = int(train[rng.integers(len(train))])
+                L = step_losses(av, subject, t, v, cfg, lpips_net)
+                opt.zero_grad(set_to_none=True)
+                L["total"].backward()
+                opt.step()
+                it += 1
+                dt = time.perf_counter() - t0
+                elapsed += dt
+                for k, x in L.items():
+                    run[k] = run.get(k, 0.0) + float(x.detach())
+                if it % log_every == 0:
+                    rec = {k: x / log_every for k, x in run.items()}
+                    rec.update(iteration=it, seconds=round(elapsed, 2),
+                               psnr_train=round(-10 * math.log10(max(rec["mse"], 1e-12)), 3))
+                    history.append(rec)
+                    run = {}
+                    bar.set_postfix(it=it, loss=f"{rec['total']:.4g}", psnr=f"{rec['psnr_train']:.2f}")
+                bar.update(1 if cfg.iters is not None else int(elapsed) - bar.n)
+                if on_step is not None:
+                    on_step(it)
+                if time.perf_counter() - last_ckpt > cfg.checkpoint_s:
+                    save()
+                    last_ckpt = time.perf_counter()
     except KeyboardInterrupt:
         save()
         bar.close()

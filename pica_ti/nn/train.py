@@ -32,6 +32,7 @@ from tqdm import tqdm
 from pica_ti.cloth.model import BodyFrame, ClothModel
 from pica_ti.cloth.stepper import GarmentCache
 from pica_ti.errors import PicaError
+from pica_ti.interrupt import StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_text
 from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
@@ -450,20 +451,22 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
     bar = tqdm(total=cfg.iterations, initial=tr.it, desc="train_gnn", unit="it", disable=not progress)
     t_start = time.perf_counter() - tr.seconds
     try:
-        while tr.it < cfg.iterations:
-            rec = tr.train_iteration()
-            tr.seconds = time.perf_counter() - t_start
-            rec["seconds"] = round(tr.seconds, 2)
-            if tr.it % cfg.val_every == 0 or tr.it == cfg.iterations:
-                rec.update(tr.validate())
-            tr.log.append(rec)
-            bar.update(1)
-            bar.set_postfix(loss=f"{rec['loss']:.3f}", r=rec["rollout"],
-                            val=f"{rec.get('val_step_err_mm', float('nan')):.2f}")
-            if tr.it % cfg.checkpoint_every == 0:
-                save()
-            if cfg.minutes is not None and tr.seconds > 60 * cfg.minutes:
-                break
+        with StepBoundaries() as at_boundary:
+            while tr.it < cfg.iterations:
+                at_boundary()  # a Ctrl-C stops between iterations: the saved state resumes exactly
+                rec = tr.train_iteration()
+                tr.seconds = time.perf_counter() - t_start
+                rec["seconds"] = round(tr.seconds, 2)
+                if tr.it % cfg.val_every == 0 or tr.it == cfg.iterations:
+                    rec.update(tr.validate())
+                tr.log.append(rec)
+                bar.update(1)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", r=rec["rollout"],
+                                val=f"{rec.get('val_step_err_mm', float('nan')):.2f}")
+                if tr.it % cfg.checkpoint_every == 0:
+                    save()
+                if cfg.minutes is not None and tr.seconds > 60 * cfg.minutes:
+                    break
     except KeyboardInterrupt:
         save()
         raise

@@ -22,6 +22,7 @@ from pica_ti.cloth.contacts import body_proxy_faces
 from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
 from pica_ti.cloth.stepper import SkinnedStepper, Stepper, make_stepper
 from pica_ti.errors import PicaError
+from pica_ti.interrupt import StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_json, write_frame_meshes, write_xdmf_sequence
 from pica_ti.sim.metrics import frame_metrics, summarise, worst
 from pica_ti.sim.scene import Scene
@@ -177,13 +178,15 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
     run = _Run(setup, per_garment, states, traj, vel, per_frame, step_times)
     t = None
     try:
-        for t in bar:
-            frame_start = list(states)
-            run.frame(t)
-            if on_frame is not None:
-                on_frame(t, states)
-            if ckpt is not None and t % checkpoint_every == 0:
-                run.save(ckpt, key, t)
+        with StepBoundaries() as at_boundary:
+            for t in bar:
+                frame_start = list(states)
+                at_boundary()  # a Ctrl-C between frames; one inside a frame is undone below
+                run.frame(t)
+                if on_frame is not None:
+                    on_frame(t, states)
+                if ckpt is not None and t % checkpoint_every == 0:
+                    run.save(ckpt, key, t)
     except KeyboardInterrupt:
         if ckpt is not None and t is not None:
             # an interrupt mid-frame: keep frames 0..t-1, which every garment finished

@@ -77,6 +77,8 @@ def test_resume_after_an_interrupt_continues_exactly(subject, tmp_path):
         assert torch.equal(sa[k], sb[k]), k
 
 
+@pytest.mark.f64  # parity with the dense reference: in float32 the splatter's alpha cut-offs (1/255, the
+# transmittance floor) flip against float64's on a few pixels (alpha 6.2e-3 apart; label 8e-7)
 def test_label_rendering_matches_the_dense_reference(fitted, subject):
     """The avatar's clothing-label image (Eq. 12) from the Taichi splatter against the dense
     torch reference renderer, same Gaussians; and it lies where the true clothing label is."""

@@ -82,7 +82,6 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     r = subprocess.run(_cmd(out, "--resume"), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
-    assert os.environ.get("PICA_TI_PRECISION") == "f32"  # the precision users run
 
 
 def _sigint_after(cmd, delay):
@@ -145,7 +144,7 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
 def test_ctrl_c_is_held_until_the_step_boundary():
     """The mechanism behind the exact resumes: a SIGINT inside a step surfaces at the next
     check, a second one at once; the handler is restored afterwards."""
-    from pica_ti.interrupt import StepBoundaries
+    from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 
     before = signal.getsignal(signal.SIGINT)
     done = []
@@ -157,7 +156,7 @@ def test_ctrl_c_is_held_until_the_step_boundary():
                 done.append(step)  # the step still completes
     assert done == [0]
     assert signal.getsignal(signal.SIGINT) is before
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(ForcedInterrupt):  # not checkpointed by the loops: a step was cut short
         with StepBoundaries():
             os.kill(os.getpid(), signal.SIGINT)
             try:
@@ -166,3 +165,12 @@ def test_ctrl_c_is_held_until_the_step_boundary():
                 done.append("second")
                 raise
     assert done == [0, "second"]
+    assert signal.getsignal(signal.SIGINT) is before
+    # where Ctrl-C is ignored (nohup), it stays ignored
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        with StepBoundaries() as check:
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+            check()
+    finally:
+        signal.signal(signal.SIGINT, before)

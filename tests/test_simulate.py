@@ -169,3 +169,17 @@ def test_checkpoint_resume_gives_the_same_result(tmp_path):
     for name in full.garments:
         assert np.allclose(res.garments[name], full.garments[name], atol=1e-6)
     assert len(res.metrics["per_frame"]) == 7
+
+
+def test_a_garments_own_stepper_wins_over_the_command_line_default(tmp_path):
+    """A garment that sets ``stepper: skinned`` stays skinned under --stepper classical (the
+    CLI name is the default for garments without their own), and no collider is built for it."""
+    from pica_ti.sim.rollout import run_scene
+    from pica_ti.sim.scene import SCENE_DIR, load_scene
+
+    p = tmp_path / "s.yaml"
+    p.write_text((SCENE_DIR / "default.yaml").read_text().replace("    template: skirt\n",
+                                                                  "    template: skirt\n    stepper: skinned\n"))
+    res = run_scene(load_scene(p), "classical", 2, progress=False)
+    g = res.metrics["garments"]["skirt"]
+    assert g["stepper"] == "skinned" and g["body_proxy_faces"] is None

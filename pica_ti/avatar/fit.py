@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from pica_ti.avatar.model import Avatar, AvatarConfig, build_avatar
 from pica_ti.errors import PicaError
-from pica_ti.interrupt import StepBoundaries
+from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.penalty import collision_penalty
 from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, load_perceptual, mse, normal_consistency,
@@ -201,6 +201,9 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
                 if time.perf_counter() - last_ckpt > cfg.checkpoint_s:
                     save()
                     last_ckpt = time.perf_counter()
+    except ForcedInterrupt:  # a second Ctrl-C inside a step: the last checkpoint stands
+        bar.close()
+        raise
     except KeyboardInterrupt:
         save()
         bar.close()

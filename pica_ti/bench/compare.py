@@ -27,6 +27,7 @@ import numpy as np
 
 from pica_ti.bench.methods import COMPARE_DEFAULT, classical_methods, make_method
 from pica_ti.cloth.model import ClothState
+from pica_ti.errors import PicaError
 from pica_ti.sim.rollout import Setup
 
 #: rollout health limits (tests/test_hard_cases.py and the neural rollouts assert the same)
@@ -80,7 +81,9 @@ def compare_scene(scene, methods=COMPARE_DEFAULT, frames: int | None = None, sta
     if "reference" not in methods:
         methods.insert(0, "reference")
     steppers = {name: make_method(name, scene.substeps, checkpoint) for name in methods}
-    setup = prepare(scene, n, stepper="classical")  # every garment simulated (with a proxy)
+    if n < 3:
+        raise PicaError(f"compare: frames must be >= 3 (two timed steps after the compiling one), got {n}")
+    setup = prepare(scene, n, force="classical")  # every garment simulated (with a proxy)
     rolls = {}
     for name in methods:
         roll = rollout(steppers[name], setup, progress=progress, desc=f"{scene.name} [{name}]")

@@ -231,7 +231,7 @@ class NeuralStepper(Stepper):
         notes = F.out_of_range(data.params)
         if notes:
             warnings.warn(f"stepper 'neural', garment '{model.name}': " + "; ".join(notes)
-                          + " (the network extrapolates there)", stacklevel=5)
+                          + " (the network extrapolates there)", stacklevel=6)
         return data
 
     def contacts_for(self, model: ClothModel, body: BodyFrame):

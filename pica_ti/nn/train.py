@@ -32,7 +32,7 @@ from tqdm import tqdm
 from pica_ti.cloth.model import BodyFrame, ClothModel
 from pica_ti.cloth.stepper import GarmentCache
 from pica_ti.errors import PicaError
-from pica_ti.interrupt import StepBoundaries
+from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_text
 from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
@@ -467,6 +467,8 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
                     save()
                 if cfg.minutes is not None and tr.seconds > 60 * cfg.minutes:
                     break
+    except ForcedInterrupt:  # a second Ctrl-C inside an iteration: the last checkpoint stands
+        raise
     except KeyboardInterrupt:
         save()
         raise

@@ -80,9 +80,10 @@ class Rollout:
         return ClothState(self.x[name][t].copy(), self.v[name][t].copy())
 
 
-def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None) -> Setup:
-    """Build ``scene`` for ``frames`` frames (default: the scene's). ``stepper`` (a name)
-    overrides every garment's own; otherwise a garment runs its ``stepper`` key or the scene's.
+def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None, force: str | None = None) -> Setup:
+    """Build ``scene`` for ``frames`` frames (default: the scene's). A garment runs ``force``
+    if given (every garment the same stepper: comparisons, benchmarks), else its own
+    ``stepper`` key, else ``stepper`` (e.g. tools/simulate.py --stepper), else the scene's.
     Only what the scene contains is built: no garments means no cloth; a garment that LBS
     serves gets no collision proxy and starts at its skinned position; simulated cloth that
     starts inside the body or within its clearance is pushed out first (a motion need not
@@ -95,7 +96,7 @@ def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None)
     garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
     G, body_x, faces = body_motion(body, motion, n)
     models = [ClothModel.from_garment(g) for g in garments]
-    names = [stepper or spec.stepper or scene.stepper for spec in scene.garments]
+    names = [force or spec.stepper or stepper or scene.stepper for spec in scene.garments]
     initial = []
     query = None
     for m, name in zip(models, names):
@@ -181,6 +182,7 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
         with StepBoundaries() as at_boundary:
             for t in bar:
                 frame_start = list(states)
+                start_state = run.run_state() if ckpt is not None else None
                 at_boundary()  # a Ctrl-C between frames; one inside a frame is undone below
                 run.frame(t)
                 if on_frame is not None:
@@ -192,7 +194,7 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
             # an interrupt mid-frame: keep frames 0..t-1, which every garment finished
             states[:] = frame_start
             run.truncate(t)
-            run.save(ckpt, key, t - 1)
+            run.save(ckpt, key, t - 1, start_state)
         raise
     return Rollout({m.name: np.stack(traj[m.name]) for m in models}, {m.name: np.stack(vel[m.name]) for m in models},
                    per_frame, step_times)
@@ -228,14 +230,18 @@ class _Run:
             del self.per_frame[name][t:]
         del self.step_times[t - 1:]
 
-    def save(self, path: Path, key: str, t: int) -> None:
-        """Everything computed up to frame t, atomically (temp file then rename)."""
+    def run_state(self) -> list:
+        """Per garment what its stepper learned so far (see :meth:`Stepper.run_state`)."""
+        return [st.run_state(m, self.setup.frames[0]) for m, st in zip(self.setup.models, self.steppers)]
+
+    def save(self, path: Path, key: str, t: int, run_state: list | None = None) -> None:
+        """Everything computed up to frame t, atomically (temp file then rename); ``run_state``
+        (default: the steppers' now) as it was at the end of frame t."""
         path.parent.mkdir(parents=True, exist_ok=True)
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             pickle.dump({"key": key, "t": t, "x": [s.x for s in self.states], "v": [s.v for s in self.states],
                          "traj": self.traj, "vel": self.vel, "per_frame": json.dumps(self.per_frame),
-                         "run_state": [st.run_state(m, self.setup.frames[0])
-                                       for m, st in zip(self.setup.models, self.steppers)],
+                         "run_state": self.run_state() if run_state is None else run_state,
                          "step_times": self.step_times}, fh)
 
 
@@ -270,12 +276,10 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     count) is resumed from; it is removed when the run completes."""
     stepper_name = stepper_obj.name if stepper_obj is not None else (stepper or scene.stepper)
     n = frames or scene.frames
-    override = None
-    if stepper_obj is not None:
-        override = "skinned" if isinstance(stepper_obj, SkinnedStepper) else stepper_name
-    elif stepper is not None:
-        override = stepper
-    setup = prepare(scene, n, override)
+    force = None
+    if stepper_obj is not None:  # a configured stepper runs every garment
+        force = "skinned" if isinstance(stepper_obj, SkinnedStepper) else stepper_name
+    setup = prepare(scene, n, stepper, force)
     key = ""
     if checkpoint:
         if stepper_obj is not None:

@@ -84,11 +84,15 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
 
 
-def _sigint_after(cmd, delay):
+def _sigint_after(cmd, delay, once=None):
+    """Run ``cmd``; ``delay`` s after the file ``once`` appears (or after the start), Ctrl-C it."""
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
+    while once is not None and not once.exists() and p.poll() is None and time.time() - t0 < 300:
+        time.sleep(0.01)
+    t0 = time.time()
     while p.poll() is None and time.time() - t0 < delay:
-        time.sleep(0.02)
+        time.sleep(0.01)
     if p.poll() is None:
         p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=600)
@@ -104,8 +108,8 @@ def test_make_subject_sigint_then_resume_gives_the_same_files(tmp_path):
     r = subprocess.run(base + ["--out", str(full)], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     part = tmp_path / "part"
-    delay = float(np.random.default_rng(3).uniform(6.0, 12.0))
-    rc, err = _sigint_after(base + ["--out", str(part)], delay)
+    delay = float(np.random.default_rng(3).uniform(0.0, 0.2))  # after its first image: while rendering
+    rc, err = _sigint_after(base + ["--out", str(part)], delay, once=part / "images" / "cam00" / "0000.png")
     if rc == 0:
         pytest.skip(f"make_subject finished within {delay:.1f} s: nothing was interrupted")
     assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)

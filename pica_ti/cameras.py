@@ -25,6 +25,13 @@ class Camera:
         """Camera centre in world coordinates (3,), metres."""
         return -self.R.T @ self.t
 
+    def resized(self, width: int, height: int) -> "Camera":
+        """The same camera with an image of width x height pixels (intrinsics scaled)."""
+        K = np.array(self.K, np.float64)
+        K[0] *= width / self.width
+        K[1] *= height / self.height
+        return Camera(K, self.R, self.t, int(width), int(height))
+
     def validate(self, where: str) -> None:
         """SceneError naming ``where`` and the field at fault."""
         for name, a, shape in (("K", self.K, (3, 3)), ("R", self.R, (3, 3)), ("t", self.t, (3,))):
@@ -67,3 +74,16 @@ def ring_cameras(count: int, radius: float, elevation: float, target: tuple, wid
         R, t = look_at(eye, np.asarray(target, np.float64))
         cams.append(Camera(K.copy(), R, t, int(width), int(height)))
     return cams
+
+
+def parse_size(spec: str, flag: str = "--size", lo: int = 8, hi: int = 4096) -> tuple[int, int]:
+    """(width, height) pixels from "WxH"; PicaError naming ``flag`` unless both are in lo..hi."""
+    from pica_ti.errors import PicaError
+
+    try:
+        w, h = (int(x) for x in str(spec).lower().split("x"))
+    except ValueError:
+        raise PicaError(f"{flag}: expected WxH in pixels such as 256x256, got {spec!r}") from None
+    if not (lo <= w <= hi and lo <= h <= hi):
+        raise PicaError(f"{flag}: width and height must be in {lo}..{hi} pixels, got {spec!r}")
+    return w, h

@@ -67,6 +67,30 @@ def new_out_dir(path: str | os.PathLike):
         raise
 
 
+@contextmanager
+def staged_out_dir(path: str | os.PathLike, flag: str = "--out"):
+    """A hidden folder beside ``path`` to write a run's outputs into, renamed onto ``path``
+    when the ``with`` block ends and removed if it raises (an interrupt included), so that
+    ``path`` is either absent or complete. ``path`` must not exist or be an empty folder
+    (PicaError naming ``flag`` otherwise)."""
+    from pica_ti.errors import PicaError
+
+    p = check_out_dir(path, flag)
+    if p.exists() and any(p.iterdir()):
+        raise PicaError(f"{flag}: {str(p)!r} exists and is not empty; choose another folder or remove it")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=p.parent, prefix=f".{p.name}.", suffix=".partial"))
+    try:
+        yield tmp
+        os.chmod(tmp, 0o755)
+        if p.exists():
+            p.rmdir()
+        os.replace(tmp, p)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:

@@ -68,11 +68,27 @@ def body():
 
 @pytest.fixture(scope="session")
 def tiny_subject(tmp_path_factory):
-    """A synthetic subject shared by the subject and fit tests: the default scene, 3 ring
-    views (cam01 held out), 3 frames, 48x40 pixels (about 17 s to make)."""
+    """A synthetic subject shared by the subject, fit and avatar tests: the default scene, 3
+    ring views (cam01 held out), 3 frames, 48x40 pixels, and the test motion 'spin' in
+    test/spin/ (about 25 s to make)."""
     from pica_ti.sim.scene import load_scene
     from pica_ti.avatar.synth import make_subject
 
     out = tmp_path_factory.mktemp("subject") / "tiny"
-    make_subject(load_scene("default"), out, 3, 1, (48, 40), 3, supersample=2, progress=False)
+    make_subject(load_scene("default"), out, 3, 1, (48, 40), 3, supersample=2, progress=False,
+                 test_motions=["spin"])
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_subject, tmp_path_factory):
+    """A finished fit of the tiny subject by tools/fit.py (40 steps: a poor avatar, but a
+    complete run folder, about 15 s)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fit_tool", ROOT / "tools" / "fit.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out = tmp_path_factory.mktemp("run") / "fit"
+    assert mod.main([str(tiny_subject), "--out", str(out), "--iters", "40", "--quiet"]) == 0
     return out

@@ -1,12 +1,14 @@
 #!/usr/bin/env python
 """Make a synthetic multi-view subject with ground truth from a scene.
 
-    python tools/make_subject.py SCENE --views N [--holdout K] --size WxH --frames F --out DIR [--resume]
+    python tools/make_subject.py SCENE --views N [--holdout K] --size WxH --frames F --out DIR
+                                 [--test-motion run,spin] [--resume]
 
 Simulates SCENE (body and garment), rasterizes it (triangles, solid texture, Lambertian
 light; not the Gaussian splatter) from N ring cameras into DIR in the subject folder format
 (see pica_ti/avatar/subject.py and docs/fitting.md), holds K views out for evaluation, and saves the true
-meshes in DIR/gt/. Interrupted runs continue with --resume.
+meshes and material in DIR/gt/; each --test-motion is simulated and rendered the same way into
+DIR/test/NAME/ (a subject folder of its own). Interrupted runs continue with --resume.
 """
 from __future__ import annotations
 
@@ -15,18 +17,6 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-
-def _size(spec: str):
-    from pica_ti.errors import PicaError
-
-    try:
-        w, h = (int(x) for x in spec.lower().split("x"))
-    except ValueError:
-        raise PicaError(f"--size: expected WxH in pixels such as 256x256, got {spec!r}") from None
-    if not (8 <= w <= 4096 and 8 <= h <= 4096):
-        raise PicaError(f"--size: width and height must be in 8..4096 pixels, got {spec!r}")
-    return w, h
 
 
 def main(argv=None) -> int:
@@ -38,6 +28,8 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=30, help="frames to simulate and render (default 30)")
     ap.add_argument("--supersample", type=int, default=2, help="samples per pixel side for anti-aliasing")
     ap.add_argument("--out", required=True, help="subject folder to write")
+    ap.add_argument("--test-motion", default="", help="motions the fit never sees, comma-separated (e.g. "
+                    "run,spin): also simulated and rendered into DIR/test/NAME/ with ground truth")
     ap.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -48,6 +40,7 @@ def main(argv=None) -> int:
     from pica_ti.errors import PicaError
     from pica_ti.sim.scene import load_scene
     from pica_ti.avatar.synth import make_subject
+    from pica_ti.cameras import parse_size
     from pica_ti.io import check_out_dir
 
     torch.set_num_threads(max(1, args.threads))
@@ -56,8 +49,9 @@ def main(argv=None) -> int:
             raise PicaError(f"--supersample: expected 1..8, got {args.supersample}")
         check_out_dir(args.out)
         scene = load_scene(args.scene)
-        meta = make_subject(scene, args.out, args.views, args.holdout, _size(args.size), args.frames,
-                            args.supersample, resume=args.resume, progress=not args.quiet)
+        meta = make_subject(scene, args.out, args.views, args.holdout, parse_size(args.size), args.frames,
+                            args.supersample, resume=args.resume, progress=not args.quiet,
+                            test_motions=[m.strip() for m in args.test_motion.split(",") if m.strip()])
     except KeyboardInterrupt:
         print(f"interrupted: frames written so far are kept in {args.out}; run again with --resume", file=sys.stderr)
         return 130

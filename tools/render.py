@@ -41,20 +41,6 @@ def _parse_frames(spec: str | None, n: int) -> range:
     return range(a, b)
 
 
-def _parse_size(spec: str | None):
-    from pica_ti.errors import PicaError
-
-    if spec is None:
-        return None
-    try:
-        w, h = (int(x) for x in spec.lower().split("x"))
-    except ValueError:
-        raise PicaError(f"--size: expected WxH in pixels such as 512x512, got {spec!r}") from None
-    if w <= 0 or h <= 0 or w > 8192 or h > 8192:
-        raise PicaError(f"--size: width and height must be in 1..8192 pixels, got {spec!r}")
-    return w, h
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sim_dir", help="output folder of tools/simulate.py")
@@ -69,12 +55,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
 
+    from pica_ti.cameras import parse_size
     from pica_ti.errors import PicaError
     from pica_ti.io import check_out_dir, new_out_dir
     from pica_ti.splat.sequence import render_sequence, sequence_cameras
 
     try:
-        size = _parse_size(args.size)
+        size = None if args.size is None else parse_size(args.size, lo=1, hi=8192)
         if not args.px_per_gaussian > 0:
             raise PicaError(f"--px-per-gaussian: expected a positive area, got {args.px_per_gaussian}")
         if args.fps is not None and not args.fps > 0:

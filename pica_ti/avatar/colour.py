@@ -25,8 +25,12 @@ class ColourMLP(nn.Module):
         self.first_c = nn.Linear(pose_dim + embed, width, bias=False)
         self.rest = nn.Sequential(nn.SiLU(), nn.Linear(width, width), nn.SiLU(), nn.Linear(width, 3))
 
-    def forward(self, feats: torch.Tensor, pose: torch.Tensor, t: int, view_dir: torch.Tensor) -> torch.Tensor:
-        """Colours (G,3) from feats (G,feat), pose (J,3) rad, frame index t, view_dir (G,3) unit."""
-        ctx = torch.cat([self.pose_proj(pose.reshape(1, -1).to(feats.dtype)), self.embedding.weight[t][None]], 1)
+    def forward(self, feats: torch.Tensor, pose: torch.Tensor, t: int | None, view_dir: torch.Tensor) -> torch.Tensor:
+        """Colours (G,3) from feats (G,feat), pose (J,3) rad, frame index t, view_dir (G,3) unit.
+
+        t None: a frame the avatar never saw (a novel motion) gets the mean of the training
+        frames' embeddings, the embedding closest to all of them in the least-squares sense."""
+        h_t = self.embedding.weight.mean(0) if t is None else self.embedding.weight[t]
+        ctx = torch.cat([self.pose_proj(pose.reshape(1, -1).to(feats.dtype)), h_t[None]], 1)
         h = self.first_g(torch.cat([feats, view_dir], 1)) + self.first_c(ctx)
         return torch.sigmoid(self.rest(h))

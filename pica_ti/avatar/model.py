@@ -50,6 +50,9 @@ class Avatar(nn.Module):
         self.cfg = cfg
         self.body = body
         self.phenotype: dict = {}  # the Anny phenotype the body was built with (saved, for rebuilding)
+        #: clothing vertices that follow the body by skinning when the layer is simulated (the
+        #: garment template's pins, e.g. a waistband); saved with the avatar
+        self.cloth_pinned = np.zeros(0, np.int64)
         f32 = torch.float32
         T, J = np.asarray(rotvec).shape[:2]
         if J != body.num_bones:
@@ -128,21 +131,34 @@ class Avatar(nn.Module):
         """Gaussians of frame t seen from camera_center (3,) m: means (G,3), scales (G,3),
         rotmats (G,3,3), opacity_logits (G,), colours (G,3), labels (G,) (1 = clothing)."""
         body_v, cloth_v = posed if posed is not None else self.posed(t)
+        return self.gaussians_at(body_v, cloth_v, self.pose(t), camera_center, t)
+
+    def gaussians_at(self, body_v, cloth_v, pose, camera_center, frame: int | None = None) -> dict:
+        """Gaussians on posed meshes body_v (V,3), cloth_v (Nc,3) m for body pose (J,3) rad seen
+        from camera_center (3,) m (Eq. 4-6, 8-9); ``frame``: the training frame whose embedding
+        the colour MLP gets, or None for a frame it never saw (the mean embedding). Keys as
+        :meth:`gaussians`."""
         Gb = self.layout_b.count
         s2, s3 = self.log_s2.exp(), self.log_s3.exp()
+        body_v = torch.as_tensor(body_v, dtype=s2.dtype)
+        cloth_v = torch.as_tensor(cloth_v, dtype=s2.dtype)
         mb, sb, Rb = mesh_gaussians(body_v, self.body_faces, self.layout_b, s2[:Gb], s3[:Gb], self.offset_n[:Gb])
         mc, sc, Rc = mesh_gaussians(cloth_v, self.cloth_faces, self.layout_c, s2[Gb:], s3[Gb:], self.offset_n[Gb:])
         means, scales, R = torch.cat([mb, mc]), torch.cat([sb, sc]), torch.cat([Rb, Rc])
         d = means - torch.as_tensor(np.asarray(camera_center), dtype=means.dtype)
         d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
         d_local = torch.einsum("gji,gj->gi", R, d)     # Eq. 9: R_i^T d
-        col = self.colour(self.features, self.pose(t), t, d_local)
+        col = self.colour(self.features, torch.as_tensor(pose, dtype=means.dtype), frame, d_local)
         return {"means": means, "scales": scales, "rotmats": R, "opacity_logits": self.opacity_logits,
                 "colours": col, "labels": self.labels}
 
     def render(self, t: int, camera, background=None, posed=None) -> RenderOutput:
         """Splat frame t into one camera (pica_ti.cameras.Camera); see pica_ti.splat.render."""
-        g = self.gaussians(t, camera.center, posed)
+        return self.render_gaussians(self.gaussians(t, camera.center, posed), camera, background)
+
+    @staticmethod
+    def render_gaussians(g: dict, camera, background=None) -> RenderOutput:
+        """Splat the Gaussians ``g`` (a :meth:`gaussians_at` dict) into one camera."""
         bg = None if background is None else torch.as_tensor(background, dtype=torch.float32)
         return render(g["means"], g["scales"], g["opacity_logits"], g["colours"], camera, rotmats=g["rotmats"],
                       labels=g["labels"], background=bg)
@@ -151,7 +167,8 @@ class Avatar(nn.Module):
     def init_args(self) -> dict:
         """What :func:`avatar_from_checkpoint` needs besides the state dict."""
         return {"config": asdict(self.cfg), "body_source": self.body.source, "phenotype": self.phenotype, "frames": self.frames,
-                "k_body": self.k_body.numpy(), "k_cloth": self.k_cloth.numpy()}
+                "k_body": self.k_body.numpy(), "k_cloth": self.k_cloth.numpy(),
+                "cloth_pinned": np.asarray(self.cloth_pinned, np.int64)}
 
 
 def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, train_views=None,
@@ -192,6 +209,7 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
     av = Avatar(body, g.rest_vertices, g.faces, g.skin_weights, subject.rotvec, subject.root_translation,
                 kb, kc, cfg)
     av.phenotype = dict(bd.get("phenotype") or {})
+    av.cloth_pinned = np.asarray(g.pinned, np.int64)
     return av
 
 
@@ -207,4 +225,5 @@ def avatar_from_checkpoint(path) -> Avatar:
                 st["rotvec0"].numpy(), st["root0"].numpy(), a["k_body"], a["k_cloth"], AvatarConfig(**a["config"]))
     av.load_state_dict(st)
     av.phenotype = dict(a.get("phenotype") or {})
+    av.cloth_pinned = np.asarray(a.get("cloth_pinned", np.zeros(0, np.int64)), np.int64)
     return av

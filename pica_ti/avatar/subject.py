@@ -139,6 +139,28 @@ def _read_png(path: Path, channels: int, size: tuple[int, int], where: str) -> n
     return np.ascontiguousarray(a)
 
 
+def load_cameras(path, views: list[str] | None = None) -> tuple[list[str], list[Camera]]:
+    """(names, cameras) of the subject folder ``path``'s views ``views`` (default all, in
+    subject.json order), validated; no image is read."""
+    root = Path(path)
+    mf = root / "subject.json"
+    meta = _read_json(mf)
+    all_views = meta.get("views")
+    if not isinstance(all_views, list) or not all_views:
+        raise SubjectError(f"{mf}: field 'views' must be a non-empty list of view names")
+    sel = list(all_views) if views is None else list(views)
+    cf = root / "cameras.json"
+    cams_d = _read_json(cf)
+    cams = []
+    for v in sel:
+        if v not in all_views:
+            raise SubjectError(f"{mf}: no view named {v!r} (views: {', '.join(all_views)})")
+        if v not in cams_d:
+            raise SubjectError(f"{cf}: view {v!r} is listed in subject.json but has no camera")
+        cams.append(_camera(cams_d[v], f"{cf}: {v}"))
+    return sel, cams
+
+
 def load_subject(path, views: list[str] | None = None, frames: int | None = None) -> Subject:
     """Load and validate the subject folder ``path`` (layout in the module docstring).
 

@@ -42,27 +42,64 @@ def subject_cameras(scene, views: int, size: tuple[int, int]) -> list[Camera]:
     return ring_cameras(views, ring["radius"], ring["elevation"], tuple(ring["target"]), size[0], size[1], ring["fov"])
 
 
-def _key(scene_file: str, views: int, holdout: int, size, frames: int, supersample: int) -> str:
-    h = hashlib.sha256(Path(scene_file).read_bytes())
-    h.update(f"|{views}|{holdout}|{size}|{frames}|{supersample}".encode())
+def _key(scene, views: int, holdout: int, size, frames: int, supersample: int, test_motions=()) -> str:
+    h = hashlib.sha256(Path(scene.file).read_bytes())
+    h.update(f"|{views}|{holdout}|{size}|{frames}|{supersample}|{json.dumps(scene.motion, sort_keys=True)}"
+             f"|{','.join(test_motions)}".encode())
     return h.hexdigest()[:16]
 
 
+def check_test_motions(scene, names) -> list[str]:
+    """``names`` as a list of procedural motion names other than the scene's own; PicaError
+    naming --test-motion otherwise."""
+    from pica_ti.body.motion import MOTION_NAMES
+
+    out = []
+    for n in names:
+        if n not in MOTION_NAMES:
+            raise PicaError(f"--test-motion: unknown motion {n!r} (expected one of {', '.join(MOTION_NAMES)})")
+        if n == scene.motion.get("name"):
+            raise PicaError(f"--test-motion: {n!r} is the training motion of {scene.file}; a test motion must be "
+                            "one the avatar never sees")
+        if n in out:
+            raise PicaError(f"--test-motion: {n!r} is named twice")
+        out.append(n)
+    return out
+
+
+def material_record(garments) -> dict:
+    """gt/material.json: the true material of every garment (density kg/m^2, stretch and shear
+    N/m, bending N*m, damping s, friction)."""
+    from dataclasses import asdict
+
+    return {"garments": {g.name: asdict(g.material) for g in garments},
+            "units": {"density": "kg/m^2", "stretch": "N/m", "shear": "N/m", "bending": "N*m", "damping": "s",
+                      "friction": "-"}}
+
+
 def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], frames: int,
-                 supersample: int = 2, resume: bool = False, progress: bool = True) -> dict:
+                 supersample: int = 2, resume: bool = False, progress: bool = True,
+                 test_motions=()) -> dict:
     """Simulate ``scene`` for ``frames`` frames and write a subject folder at ``out`` with
     ``views`` cameras (``holdout`` of them held out) at ``size`` = (W, H) pixels. Returns the
     subject.json contents. With ``resume``, frames already on disk from the same settings are
-    kept; otherwise an existing subject folder is an error."""
+    kept; otherwise an existing subject folder is an error.
+
+    ``test_motions``: procedural motion names also simulated and rendered, from the same
+    cameras and start, into ``out/test/NAME/`` (each a subject folder of its own, with gt/),
+    for evaluating novel motions the fit never sees."""
+    from dataclasses import replace
+
     from pica_ti.sim.rollout import run_scene
 
     out = Path(out)
     if views < 1 or frames < 1:
         raise PicaError(f"--views and --frames must be >= 1, got {views} and {frames}")
+    test_motions = check_test_motions(scene, test_motions)
     if len(scene.garments) == 0:
         raise PicaError(f"{scene.file}: a subject needs at least one garment (the clothing layer)")
     hold = holdout_indices(views, holdout)
-    key = _key(scene.file, views, holdout, tuple(size), frames, supersample)
+    key = _key(scene, views, holdout, tuple(size), frames, supersample, test_motions)
     state_file = out / ".make_subject.json"
     if out.exists() and any(out.iterdir()):
         prev = json.loads(state_file.read_text()).get("key") if state_file.is_file() else None
@@ -122,9 +159,15 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
             write_png(out / "images" / n / frame_name(t), rgb)
             write_png(out / "masks" / n / frame_name(t), mask)
             write_png(out / "labels" / n / frame_name(t), label)
+    atomic_write_json(gt / "material.json", material_record(garments))
+    for name in test_motions:
+        test_scene = replace(scene, motion={"name": name, "file": None, "params": {}, "speed": 1.0})
+        make_subject(test_scene, out / "test" / name, views, holdout, size, frames, supersample, resume=resume,
+                     progress=progress)
     g0 = scene.garments[0]
     meta = {"format": FORMAT, "version": VERSION, "frames": frames, "fps": scene.fps, "views": names,
             "holdout": [names[i] for i in hold], "background": list(BACKGROUND),
+            "motion": scene.motion.get("name") or str(scene.motion.get("file")), "test_motions": test_motions,
             "body": {"model": "anny", "topology": scene.body["topology"], "phenotype": scene.body["phenotype"]},
             "garment": {"name": g0.name, "template": g0.template, "params": g0.params},
             "source": {"scene": str(scene.file), "renderer": "pica_ti.avatar.raster", "supersample": supersample,

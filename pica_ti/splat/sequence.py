@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from pica_ti import runtime
-from pica_ti.cameras import Camera, ring_cameras
+from pica_ti.cameras import ring_cameras
 from pica_ti.io import atomic_write_json, write_png
 from pica_ti.mesh.topology import face_normals
 from pica_ti.splat.gaussians import MeshGaussians, gaussians_per_face, mesh_gaussians, write_3dgs_ply
@@ -55,14 +55,7 @@ def sequence_cameras(scene, rest: np.ndarray, size: tuple[int, int] | None = Non
         extent = float((hi - lo).max())
         cams = ring_cameras(4, 1.6 * extent + 1.0, float(c[1]), tuple(float(x) for x in c), 256, 256, 45.0)
     if size is not None:
-        out = []
-        for cam in cams:
-            sx, sy = size[0] / cam.width, size[1] / cam.height
-            K = cam.K.copy()
-            K[0] *= sx
-            K[1] *= sy
-            out.append(Camera(K, cam.R, cam.t, size[0], size[1]))
-        cams = out
+        cams = [cam.resized(*size) for cam in cams]
     for i, cam in enumerate(cams):
         cam.validate(f"camera {i}")
     return cams

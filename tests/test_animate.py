@@ -1,0 +1,212 @@
+"""The physics-integrated avatar: a fitted avatar driven through a motion it never saw
+(tools/animate.py), scored against the truth (tools/evaluate.py), and the test motions of a
+synthetic subject (tools/make_subject.py --test-motion)."""
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pica_ti.avatar.animate import CLOTHING, avatar_layers, load_motion, simulate_avatar
+from pica_ti.avatar.evaluate import masked_psnr, masked_ssim, surface_error_mm, union_mask
+from pica_ti.avatar.run_dir import load_run
+from pica_ti.avatar.subject import load_subject
+from pica_ti.cloth.material import Material
+from pica_ti.mesh.query import TriangleMeshQuery
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def tool(name):
+    spec = importlib.util.spec_from_file_location(f"{name}_tool", ROOT / "tools" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+@pytest.fixture(scope="module")
+def run(tiny_run):
+    return load_run(tiny_run)
+
+
+@pytest.fixture(scope="module")
+def animations(run):
+    """Four frames of 'run' (a motion the avatar never saw) with both steppers, from the
+    reconstruction and, for the classical one, from the rest shape."""
+    av = run.avatar
+    motion = load_motion("run", av, 4, 30.0)
+    out = {s: simulate_avatar(av, motion, Material(), s, 4) for s in ("classical", "neural")}
+    for s in ("classical", "neural"):
+        out[s + "-rest"] = simulate_avatar(av, motion, Material(), s, 4, layers=avatar_layers(av, "rest"))
+    return out
+
+
+# ----------------------------------------------------------------------------- animate
+@pytest.mark.parametrize("stepper", ["classical", "neural"])
+def test_the_clothing_is_simulated_and_pinned_to_the_lbs_body(animations, run, stepper):
+    """The body is LBS of the fitted rest mesh (checked against a hand-written LBS), the pins
+    sit exactly on their skinned targets, the free cloth moves by physics (not LBS) and
+    stays out of the body."""
+    sim = animations[stepper]
+    av, L = run.avatar, avatar_layers(run.avatar)
+    setup, x = sim["setup"], sim["cloth_x"]
+    G = setup.transforms.numpy()
+    W = L.body_weights
+    A = np.einsum("vj,tjab->tvab", W, G)
+    body_ref = np.einsum("tvab,vb->tva", A[..., :3, :3], L.body_rest) + A[..., :3, 3]
+    assert np.abs(sim["body_x"] - body_ref).max() < 1e-9
+    model = setup.models[0]
+    assert model.pinned.sum() == len(av.cloth_pinned) > 0
+    for t in range(len(x)):
+        target = model.skinned(setup.transforms[t])
+        assert np.abs(x[t][model.pinned] - target[model.pinned]).max() < 1e-5
+    lbs = np.stack([model.skinned(setup.transforms[t]) for t in range(len(x))])
+    free = ~model.pinned
+    # physics, not skinning: the free vertices lag the body (several mm after 3 frames of running)
+    assert np.linalg.norm(x[-1][free] - lbs[-1][free], axis=1).mean() > 2e-3
+    assert np.isfinite(x).all()
+    pen = [d["penetration_fraction"] for d in sim["rollout"].per_frame[CLOTHING]]
+    assert max(pen[1:]) < 0.02, pen
+
+
+def test_the_neural_stepper_agrees_with_the_classical_one_on_the_avatar(animations):
+    """From the avatar's rest shape, three frames of running: the neural cloth is within 3 mm
+    (mean) of the classical reference, under a quarter of how far the cloth moved (so neither a
+    frozen cloth nor LBS meets the bound; measured 1.8 mm against 11 mm moved). From this
+    40-step fit's reconstruction (edges stretched up to 2.2x by its deformation MLP) the
+    network is out of its training range and barely moves: recorded, not bounded."""
+    a, b = animations["classical-rest"]["cloth_x"], animations["neural-rest"]["cloth_x"]
+    gap = np.linalg.norm(a[-1] - b[-1], axis=1).mean()
+    moved = np.linalg.norm(a[-1] - a[0], axis=1).mean()
+    assert gap < 3e-3 and gap < 0.25 * moved, (gap, moved)
+    assert np.isfinite(animations["neural"]["cloth_x"]).all()
+
+
+def test_the_gaussians_ride_on_both_meshes(animations, run):
+    """Every Gaussian of an animated frame sits on its layer's triangle (within its learned
+    normal offset), in the body and the clothing."""
+    av = run.avatar
+    sim = animations["classical"]
+    t = len(sim["body_x"]) - 1
+    with torch.no_grad():
+        g = av.gaussians_at(sim["body_x"][t], sim["cloth_x"][t], sim["poses"][t], np.array([0.0, 1.0, 3.0]))
+    means = g["means"].double().numpy()
+    Gb = av.num_gaussians[0]
+    off = av.offset_n.detach().abs().double().numpy()
+    for sl, x, f in ((slice(0, Gb), sim["body_x"][t], av.body_faces.numpy()),
+                     (slice(Gb, None), sim["cloth_x"][t], av.cloth_faces.numpy())):
+        d = np.abs(TriangleMeshQuery(x, f).signed_distance(means[sl])[0])
+        assert (d <= off[sl] + 2e-5).all(), (d - off[sl]).max()
+
+
+def test_animate_tool_writes_frames_videos_meshes_and_metrics(tiny_run, tmp_path, run):
+    out = tmp_path / "anim"
+    assert tool("animate")([str(tiny_run), "--motion", "spin", "--frames", "3", "--out", str(out), "--views",
+                            "cam00,cam02", "--size", "32x24", "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["frames"] == 3 and m["width"] == 32 and m["height"] == 24 and m["cameras"] == 2
+    ms = m["ms_per_frame"]
+    assert math.isclose(ms["total"], ms["body"] + ms["cloth"] + ms["gaussians"] + ms["render"])
+    assert len(m["per_frame"]) == 3 and m["material_source"].startswith("default")
+    for v in ("cam00", "cam02"):
+        assert (out / f"{v}.mp4").stat().st_size > 0
+        assert sorted(p.name for p in (out / "frames").glob(f"{v}_*.png")) == [f"{v}_{t:04d}.png" for t in range(3)]
+    from pica_ti.io import read_xdmf_sequence
+
+    times, X, _, part = read_xdmf_sequence(out / "meshes.xdmf")
+    assert len(times) == 3 and X.shape[1] == run.avatar.body_rest.shape[0] + run.avatar.cloth_rest.shape[0]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
+# ----------------------------------------------------------------------------- test motions
+def test_test_motion_is_a_subject_of_its_own_with_truth(tiny_subject):
+    """make_subject --test-motion: test/spin loads as a subject with the same cameras, its
+    truth starts where the training motion's does (both from rest) and then departs."""
+    train = load_subject(tiny_subject)
+    test = load_subject(tiny_subject / "test" / "spin")
+    assert test.views == train.views and test.holdout == train.holdout
+    for a, b in zip(test.cameras, train.cameras):
+        assert np.allclose(a.K, b.K) and np.allclose(a.R, b.R)
+    assert test.meta["motion"] == "spin" and train.meta["test_motions"] == ["spin"]
+    g0 = np.load(tiny_subject / "gt" / "trajectory.npz")["skirt"]
+    g1 = np.load(tiny_subject / "test" / "spin" / "gt" / "trajectory.npz")["skirt"]
+    assert np.abs(g0[0] - g1[0]).max() < 1e-9
+    assert np.abs(test.rotvec[-1] - train.rotvec[-1]).max() > 0.005
+    assert np.abs(g0[-1] - g1[-1]).max() > 2e-4  # 0.67 mm by frame 2: both motions ramp in from rest
+    mat = json.loads((tiny_subject / "gt" / "material.json").read_text())["garments"]["skirt"]
+    assert mat == {"density": 0.2, "stretch": 50.0, "shear": 10.0, "bending": 2e-6, "damping": 0.005,
+                   "friction": 0.5}
+
+
+# ----------------------------------------------------------------------------- scores
+def _ssim_brute(a, b, window=11, sigma=1.5):
+    """SSIM by explicit windows (a 2-D Gaussian per pixel, no convolutions), one channel."""
+    x = np.arange(window) - (window - 1) / 2
+    g = np.exp(-x ** 2 / (2 * sigma ** 2))
+    w = np.outer(g, g) / np.outer(g, g).sum()
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    H, W = a.shape
+    out = np.empty((H - window + 1, W - window + 1))
+    for i in range(out.shape[0]):
+        for j in range(out.shape[1]):
+            pa, pb = a[i:i + window, j:j + window], b[i:i + window, j:j + window]
+            ma, mb = (w * pa).sum(), (w * pb).sum()
+            va, vb = (w * pa * pa).sum() - ma ** 2, (w * pb * pb).sum() - mb ** 2
+            cov = (w * pa * pb).sum() - ma * mb
+            out[i, j] = ((2 * ma * mb + c1) * (2 * cov + c2)) / ((ma ** 2 + mb ** 2 + c1) * (va + vb + c2))
+    return out
+
+
+def test_masked_scores_match_independent_computations():
+    """Hand-made images: a constant error c inside the region gives PSNR -10 log10(c^2)
+    whatever lies outside it; the masked SSIM equals a brute-force windowed SSIM averaged over
+    the region's window centres."""
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0.2, 0.8, (30, 34, 3))
+    region = np.zeros((30, 34), bool)
+    region[8:22, 5:25] = True
+    img = gt.copy()
+    img[region] += 0.05
+    img[~region] = rng.uniform(0, 1, (int((~region).sum()), 3))  # outside: anything
+    assert math.isclose(masked_psnr(img, gt, region), -10 * math.log10(0.05 ** 2), rel_tol=1e-9)
+    assert masked_psnr(gt, gt, region) == math.inf
+    ref = np.mean([_ssim_brute(img[..., c], gt[..., c]) for c in range(3)], axis=0)
+    centres = region[5:5 + ref.shape[0], 5:5 + ref.shape[1]]
+    assert math.isclose(masked_ssim(img, gt, region), ref[centres].mean(), rel_tol=1e-6)
+    assert union_mask(np.eye(3), np.fliplr(np.eye(3)) * 0.4).sum() == 3  # alpha 0.4 is not in
+
+
+def test_clothing_error_matches_hand_made_meshes():
+    """Same topology: a rigid shift by (3, 4, 0) mm is a 5 mm error. Other topology: a 4x4 and
+    a 9x9 grid of the same square, 2 mm apart, are 2 mm apart both ways."""
+    def grid(n, z):
+        u = np.linspace(0, 0.1, n)
+        v = np.array([(a, b, z) for b in u for a in u])
+        f = [(i * n + j, i * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
+        f += [(i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
+        return v, np.array(f)
+
+    v, f = grid(5, 0.0)
+    assert math.isclose(surface_error_mm(v + [0.003, 0.004, 0.0], f, v, f), 5.0, rel_tol=1e-9)
+    a, fa = grid(4, 0.0)
+    b, fb = grid(9, 0.002)
+    assert math.isclose(surface_error_mm(a, fa, b, fb), 2.0, rel_tol=1e-6)
+
+
+def test_evaluate_tool_reports_every_method_against_the_truth(tiny_run, tiny_subject, tmp_path, run):
+    """The report's first-frame clothing error of the LBS baseline equals an independent
+    computation from the avatar's start shape and the stored truth."""
+    out = tmp_path / "ev"
+    assert tool("evaluate")([str(tiny_run), "--test-motion", "spin", "--out", str(out), "--quiet"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["methods"]) == {"physics", "lbs", "nearest"} and rep["views"] == ["cam01"]
+    for r in rep["methods"].values():
+        assert len(r["per_frame"]) == 3 and all(math.isfinite(x["cloth_error_mm"]) for x in r["per_frame"])
+    gt = np.load(tiny_subject / "test" / "spin" / "gt" / "trajectory.npz")["skirt"]
+    L = avatar_layers(run.avatar)
+    want = 1e3 * np.linalg.norm(L.cloth_start - gt[0], axis=1).mean()  # frame 0 is the rest pose
+    assert math.isclose(rep["methods"]["lbs"]["per_frame"][0]["cloth_error_mm"], want, rel_tol=1e-4)
+    assert (out / "curves.png").is_file() and (out / "strip.png").is_file()

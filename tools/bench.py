@@ -1,7 +1,12 @@
 #!/usr/bin/env python
 """Benchmarks: speed against error of the cloth solvers, and the Gaussian splatter.
 
-    python tools/bench.py --out bench.json [--quick] [--only cloth|splat|newton] [--sizes 1k,5k] [--settings implicit,neural]
+    python tools/bench.py --out bench.json [--quick] [--only cloth|splat|animate|newton] [--sizes 1k,5k] [--settings implicit,neural]
+                          [--run FIT_DIR]
+
+``--only animate`` times the physics-integrated avatar (LBS body, simulated clothing, Gaussians,
+splatting) at 512x512 with one camera, split per part (pica_ti/bench/animate.py); ``--run``
+times a fitted avatar instead of the default scene's.
 
 ``--only newton`` runs the optional side-by-side with the ``newton`` package's VBD and XPBD
 cloth solvers (pica_ti/bench/newton.py; needs the ``bench`` extra: ``pip install -e .[bench]``).
@@ -30,11 +35,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
-    ap.add_argument("--only", choices=("cloth", "splat", "newton"),
+    ap.add_argument("--only", choices=("cloth", "splat", "animate", "newton"),
                     help="one benchmark; 'newton' (the optional Newton VBD/XPBD side-by-side) runs only when named")
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
     ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
                                        "(e.g. 'implicit n1,neural'); the reference always runs")
+    ap.add_argument("--run", help="animate: a tools/fit.py output folder to time instead of the default avatar")
     args = ap.parse_args(argv)
 
     from pica_ti.io import atomic_write_json
@@ -78,6 +84,15 @@ def main(argv=None) -> int:
         else:
             result["splat"] = run_splat_benchmark(quick=args.quick)
             atomic_write_json(args.out, result)
+    if args.only in (None, "animate"):
+        from pica_ti.bench.animate import run_animate_benchmark
+
+        result["animate"] = a = run_animate_benchmark(quick=args.quick, run_dir=args.run)
+        atomic_write_json(args.out, result)
+        print(f"animation of {a['avatar']} ({a['gaussians']['body']} + {a['gaussians']['clothing']} Gaussians, "
+              f"{a['width']}x{a['height']}, 1 camera, {a['timed_frames']} timed frames; floor {a['floor_fps']} fps):")
+        print(table(a["rows"], ["stepper", "body_ms", "cloth_ms", "gaussians_ms", "render_ms", "total_ms", "fps",
+                                "meets_floor"]))
     atomic_write_json(args.out, result)
     print(f"-> {args.out}")
     return 0

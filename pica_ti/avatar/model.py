@@ -178,7 +178,7 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
     ``garment_mesh`` (OBJ/PLY in the rest pose) or the garment template named in
     subject.json, Gaussians per face from the frame-0 pose at the training cameras
     (``train_views`` indices; default the subject's split)."""
-    from pica_ti.cloth.garment import load_garment_mesh, make_template
+    from pica_ti.cloth.garment import load_garment_mesh
 
     cfg = cfg or AvatarConfig()
     bd = subject.meta.get("body") or {}
@@ -187,15 +187,8 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
     if list(body.bone_names) != list(subject.bone_names):
         raise PicaError(f"{subject.root / 'poses.npz'}: bone_names do not match the Anny rig "
                         f"({len(subject.bone_names)} names against {body.num_bones})")
-    if garment_mesh is not None:
-        g = load_garment_mesh(garment_mesh, body, "top")
-    else:
-        gd = subject.meta.get("garment")
-        if not gd or not gd.get("template"):
-            raise PicaError(f"{subject.root / 'subject.json'}: no 'garment' template hint; pass a clothing "
-                            "template mesh (fit.py --garment-mesh FILE)")
-        g = make_template(gd["template"], body, gd.get("params"), name=gd.get("name"),
-                          phenotype=bd.get("phenotype") or {}, where=f"{subject.root / 'subject.json'}: garment")
+    g = load_garment_mesh(garment_mesh, body, "top") if garment_mesh is not None else \
+        template_garment(subject.meta, body, subject.root / "subject.json")
     train = train_views if train_views is not None else subject.split()[0]
     cams = [subject.cameras[i] for i in train]
     with torch.no_grad():
@@ -213,6 +206,18 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
     return av
 
 
+def template_garment(meta: dict, body: BodyModel, where):
+    """The clothing template a subject.json's 'garment' hint names (pica_ti.cloth.garment.Garment,
+    rest pose of ``body``); PicaError naming ``where`` when there is none."""
+    from pica_ti.cloth.garment import make_template
+
+    gd = meta.get("garment")
+    if not gd or not gd.get("template"):
+        raise PicaError(f"{where}: no 'garment' template hint; pass a clothing template mesh (fit.py --garment-mesh FILE)")
+    return make_template(gd["template"], body, gd.get("params"), name=gd.get("name"),
+                         phenotype=(meta.get("body") or {}).get("phenotype") or {}, where=f"{where}: garment")
+
+
 def avatar_from_checkpoint(path) -> Avatar:
     """Rebuild an avatar saved by tools/fit.py (DIR/avatar.pt)."""
     ck = torch.load(path, map_location="cpu", weights_only=False)
@@ -220,6 +225,9 @@ def avatar_from_checkpoint(path) -> Avatar:
     topo = a["body_source"].split(":", 1)[1] if ":" in a["body_source"] else "notoes_collapse10pc"
     body = load_anny(a.get("phenotype") or {}, topo)
     st = ck["state"]
+    if st["cloth_rest"].numel() == 0 or st["cloth_faces"].numel() == 0:
+        raise PicaError(f"{path}: the avatar has no clothing layer (pica_ti avatars are double-layer: body and "
+                        "clothing)")
     J = body.num_bones
     av = Avatar(body, st["cloth_rest"].numpy(), st["cloth_faces"].numpy(), np.full((st["cloth_rest"].shape[0], J), 1.0 / J),
                 st["rotvec0"].numpy(), st["root0"].numpy(), a["k_body"], a["k_cloth"], AvatarConfig(**a["config"]))

@@ -49,13 +49,20 @@ def default_avatar(size: tuple[int, int] = (512, 512), px_per_gaussian: float = 
     return av, cams[0], scene
 
 
-def run_animate_benchmark(quick: bool = False, run_dir=None, steppers=("classical", "neural"),
+#: methods of pica_ti.bench.methods timed by default: the two steppers as tools/animate.py runs
+#: them (classical; neural+cycle, the neural stepper's default), the neural one without its
+#: two-grid correction (neural), and a cheap classical setting (classical-n1)
+STEPPER_ROWS = ("classical", "neural+cycle", "neural", "classical-n1")
+
+
+def run_animate_benchmark(quick: bool = False, run_dir=None, steppers=STEPPER_ROWS,
                           size: tuple[int, int] = (512, 512), motion: str = "run", threads: int = 1) -> dict:
     """Animate ``frames`` frames of ``motion`` with each stepper at ``size`` with one camera and
     ``threads`` torch threads (the tools' default: 1); returns {'rows': [{stepper, ms_per_frame
     split, fps, ...}], 'machine', ...}."""
     from pica_ti.avatar.animate import load_motion, render_frames, simulate_avatar
     from pica_ti.cloth.material import Material
+    from pica_ti.bench.methods import make_method, method
 
     torch.set_num_threads(threads)
     frames = 6 if quick else 16
@@ -73,7 +80,8 @@ def run_animate_benchmark(quick: bool = False, run_dir=None, steppers=("classica
     mo = load_motion(motion, av, frames, 30.0)
     rows = []
     for name in steppers:
-        sim = simulate_avatar(av, mo, Material(), name, frames)
+        m = method(name)
+        sim = simulate_avatar(av, mo, Material(), m.stepper, frames, stepper=make_method(name))
         tg, tr = [], []
         for _, _, _, sg, sr in render_frames(av, sim["body_x"], sim["cloth_x"], sim["poses"], [cam]):
             tg.append(sg)
@@ -81,7 +89,7 @@ def run_animate_benchmark(quick: bool = False, run_dir=None, steppers=("classica
         ms = {"body": 1e3 * sim["body_seconds"], "cloth": 1e3 * float(np.mean(sim["cloth_seconds"][1:])),
               "gaussians": 1e3 * float(np.mean(tg[1:])), "render": 1e3 * float(np.mean(tr[1:]))}
         total = sum(ms.values())
-        rows.append({"stepper": name, **{f"{k}_ms": v for k, v in ms.items()}, "total_ms": total,
+        rows.append({"stepper": name, "label": m.label, **{f"{k}_ms": v for k, v in ms.items()}, "total_ms": total,
                      "fps": 1e3 / total, "meets_floor": 1e3 / total >= FLOOR_FPS,
                      "share": {k: v / total for k, v in ms.items()}})
     gb, gc = av.num_gaussians

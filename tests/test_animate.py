@@ -210,3 +210,92 @@ def test_evaluate_tool_reports_every_method_against_the_truth(tiny_run, tiny_sub
     want = 1e3 * np.linalg.norm(L.cloth_start - gt[0], axis=1).mean()  # frame 0 is the rest pose
     assert math.isclose(rep["methods"]["lbs"]["per_frame"][0]["cloth_error_mm"], want, rel_tol=1e-4)
     assert (out / "curves.png").is_file() and (out / "strip.png").is_file()
+
+
+# ----------------------------------------------------------------------------- bad input
+def refused_in_process(main, argv, capsys, *words):
+    """Exit status 2 with one 'error:' line naming ``words``."""
+    assert main([str(a) for a in argv]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1, err
+    for w in words:
+        assert w in err[0], (w, err[0])
+
+
+def test_a_run_folder_without_a_finished_fit_is_refused(tiny_run, tmp_path, capsys):
+    half = tmp_path / "half"
+    half.mkdir()
+    (half / "checkpoint.pt").write_bytes((tiny_run / "avatar.pt").read_bytes())
+    for name, argv in (("animate", ["--motion", "run", "--out", tmp_path / "a"]),
+                       ("evaluate", ["--test-motion", "spin", "--out", tmp_path / "e"]),
+                       ("fit_material", [])):
+        refused_in_process(tool(name), [half, *argv], capsys, "avatar.pt", "no finished fit", "--resume")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "e").exists()
+
+
+def test_a_motion_with_other_bones_is_refused(tiny_run, tmp_path, capsys, run):
+    from pica_ti.body.motion import make_motion
+
+    bones = list(run.avatar.body.bone_names)
+    m = make_motion("walk", 4, bone_names=bones)
+    from pica_ti.body.motion import Motion
+
+    Motion(bones[:-1], m.rotvec[:, :-1], m.root_translation, 30.0, "short").save(tmp_path / "short.npz")
+    refused_in_process(tool("animate"), [tiny_run, "--motion", tmp_path / "short.npz", "--out", tmp_path / "a"],
+                       capsys, "short.npz", "bones do not match", f"{len(bones) - 1} bones against {len(bones)}")
+    refused_in_process(tool("animate"), [tiny_run, "--motion", "moonwalk", "--out", tmp_path / "a"], capsys,
+                       "'moonwalk'", "neither a motion name")
+    assert not (tmp_path / "a").exists()
+
+
+def test_a_missing_test_motion_is_refused(tiny_run, tmp_path, capsys):
+    refused_in_process(tool("evaluate"), [tiny_run, "--test-motion", "jump", "--out", tmp_path / "e"], capsys,
+                       "no test motion 'jump'", "it has: spin", "--test-motion")
+    assert not (tmp_path / "e").exists()
+
+
+def test_a_material_fit_without_clothing_is_refused(tiny_run, tmp_path, capsys):
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    ck = torch.load(tiny_run / "avatar.pt", weights_only=False)
+    ck["state"]["cloth_rest"] = ck["state"]["cloth_rest"][:0]
+    ck["state"]["cloth_faces"] = ck["state"]["cloth_faces"][:0]
+    torch.save(ck, bare / "avatar.pt")
+    refused_in_process(tool("fit_material"), [bare], capsys, "avatar.pt", "no clothing layer")
+    assert not (bare / "material.json").exists()
+
+
+def test_fit_material_tool_on_the_true_trajectory_starts_at_the_truth(tiny_run, tiny_subject, tmp_path):
+    """tools/fit_material.py --trajectory truth: the subject's true garment, body and poses line
+    up with the fit's cloth model, so one implicit step from the truth at the true (default)
+    material lands within 0.5 mm RMS of the next true state (solver tolerance and the truth's
+    substeps); with the stiffnesses x5 off it does not. The report names what it fitted."""
+    out = tmp_path / "mat.json"
+    assert tool("fit_material")([str(tiny_run), "--trajectory", "truth", "--iters", "0", "--out", str(out),
+                                 "--quiet"]) == 0
+    rep = json.loads(out.read_text())
+    f = rep["fit"]
+    assert rep["trajectory"] == "truth" and rep["density_held"] == 0.2 and f["steps"] == 1
+    assert f["objective"]["initial_rms_mm"] < 0.5, f["objective"]
+    assert set(f["relative_std_error"]) == {"stretch", "shear", "bending"} and "summary" in f
+    from pica_ti.avatar.material import fit_run_material
+
+    off = fit_run_material(run_obj := load_run(tiny_run), iters=0, source="truth",
+                           init=Material(stretch=250.0, shear=50.0, bending=1e-5))
+    assert off["fit"]["objective"]["initial_rms_mm"] > 4 * f["objective"]["initial_rms_mm"], off["fit"]["objective"]
+    assert run_obj.material_file == tiny_run / "material.json" and not run_obj.material_file.exists()
+
+
+def test_demo_runs_end_to_end_and_resumes_stage_by_stage(tmp_path, capsys):
+    """tools/demo.py with a budget of seconds (its figures are not asserted): every stage's
+    output is there, and a second run finds every stage done."""
+    out = tmp_path / "demo"
+    argv = ["--out", str(out), "--iters", "5", "--frames", "3", "--size", "32x32", "--views", "3",
+            "--material-iters", "0", "--material-frames", "3", "--quiet"]
+    assert tool("demo")(argv) == 0
+    for f in ("subject/subject.json", "subject/test/spin/subject.json", "fit/avatar.pt", "fit/material.json",
+              "animation/cam00.mp4", "animation/metrics.json", "evaluation/report.json", "evaluation/strip.png"):
+        assert (out / f).is_file(), f
+    capsys.readouterr()
+    assert tool("demo")(argv) == 0
+    assert capsys.readouterr().out.count("done already") == 5

@@ -1,0 +1,117 @@
+"""The clothing material of a fitted avatar (PICA Eq. 18): the trajectory it is fitted to, and
+the report tools/fit_material.py writes.
+
+The reconstructed clothing p^r_t is the avatar's posed clothing at each training frame t
+(Eq. 7: template + rest offsets + the frame's deformation, skinned by the fitted weights and
+pose); the body is the avatar's posed body of the same frame. The cloth model is the one
+:mod:`pica_ti.avatar.animate` simulates (rest shape, pins, weights), so the fitted material is
+the one that animation runs with. The fit itself is :func:`pica_ti.cloth.material_fit.fit_material`.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, replace
+
+import numpy as np
+import torch
+
+from pica_ti.avatar.animate import CLOTHING, avatar_layers
+from pica_ti.cloth.contacts import body_proxy_faces
+from pica_ti.cloth.material import Material
+from pica_ti.cloth.model import BodyFrame, ClothModel
+from pica_ti.errors import PicaError
+
+TRAJECTORIES = ("fit", "truth")
+
+
+@torch.no_grad()
+def reconstructed_trajectory(av, frames: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+    """The avatar's clothing (T,Nc,3) m, body (T,V,3) m and bone transforms (T,J,4,4) at
+    training frames first..first+frames-1, float64."""
+    cloth, body, G = [], [], []
+    for t in range(first, first + frames):
+        g = av.geometry(t)
+        cloth.append(g["cloth"].double().numpy())
+        body.append(g["body"].double().numpy())
+        G.append(av.transforms(t).double())
+    return np.stack(cloth), np.stack(body), torch.stack(G)
+
+
+def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+    """The synthetic subject's true garment (T,Nc,3) and body (T,V,3) motion, m, and the true
+    poses' bone transforms; PicaError unless the truth exists and shares the avatar's meshes."""
+    sub_root = run.subject_root
+    if sub_root is None:
+        run.subject()  # raises, naming the missing folder
+    f = sub_root / "gt" / "trajectory.npz"
+    if not f.is_file():
+        raise PicaError(f"{f}: missing: --trajectory truth needs a synthetic subject with ground truth")
+    meta = run.subject_meta()
+    g = (meta.get("garment") or {}).get("name")
+    z = np.load(f)
+    if g not in z or "body" not in z:
+        raise PicaError(f"{f}: no trajectory for the garment {g!r} (or the body) that subject.json names")
+    cloth, body = np.asarray(z[g], np.float64), np.asarray(z["body"], np.float64)
+    if cloth.shape[1] != av.cloth_rest.shape[0] or body.shape[1] != av.body_rest.shape[0]:
+        raise PicaError(f"{f}: the true meshes ({body.shape[1]} body, {cloth.shape[1]} garment vertices) are not the "
+                        f"avatar's ({av.body_rest.shape[0]}, {av.cloth_rest.shape[0]}): the fit used another "
+                        "template or body topology, so --trajectory truth cannot be used")
+    if first + frames > len(cloth):
+        raise PicaError(f"{f}: has {len(cloth)} frames, {first + frames} were asked for")
+    sub = run.subject(first + frames)
+    with torch.no_grad():
+        G = av.body.transforms(torch.as_tensor(sub.rotvec[first:]).double(),
+                               torch.as_tensor(sub.root_translation[first:]).double())
+    return cloth[first:first + frames], body[first:first + frames], G
+
+
+def fit_run_material(run, density: float | None = None, iters: int = 8, frames: int | None = None,
+                     source: str = "fit", progress: bool = False, init: Material | None = None,
+                     first: int = 0) -> dict:
+    """Fit the clothing material of the finished fit ``run`` (a FittedRun) to its reconstructed
+    clothing (``source`` "fit") or to the subject's true garment motion ("truth"), with the
+    areal ``density`` kg/m^2 held (default: the default material's). Returns the
+    material.json contents: {'material', 'fit' (MaterialFit.to_json), 'trajectory',
+    'frames', 'density_held', 'fps'}. The trajectory is frames first..first+frames-1 (default
+    all the fit used)."""
+    from pica_ti.cloth.material_fit import fit_material
+
+    if source not in TRAJECTORIES:
+        raise PicaError(f"--trajectory: expected one of {', '.join(TRAJECTORIES)}, got {source!r}")
+    av = run.avatar
+    ck = run.root / "avatar.pt"
+    if av.cloth_faces.numel() == 0 or av.cloth_rest.shape[0] == 0:
+        raise PicaError(f"{ck}: the avatar has no clothing layer, so there is no material to fit")
+    if not 0 <= first <= av.frames - 3:
+        raise PicaError(f"--first-frame: expected 0..{av.frames - 3} (the fit has {av.frames} frames), got {first}")
+    n = frames or av.frames - first
+    if not 3 <= n <= av.frames - first:
+        raise PicaError(f"--frames: the material fit needs 3..{av.frames - first} frames from frame {first}, got {n}")
+    base = init or Material()
+    rho = float(density) if density is not None else base.density
+    start = replace(base, density=rho, stretch=base.stretch / base.density * rho, shear=base.shear / base.density * rho,
+                    bending=base.bending / base.density * rho)  # the same ratios at the held density
+    L = avatar_layers(av, "rest")
+    if source == "fit":
+        model = ClothModel.from_mesh(CLOTHING, L.cloth_rest, L.cloth_faces, L.pinned, L.cloth_weights, start)
+    else:  # the true garment: the subject's template, its own weights and pins
+        from pica_ti.avatar.model import template_garment
+
+        g = template_garment(run.subject_meta(), av.body, run.subject_root / "subject.json")
+        g.material = start
+        model = ClothModel.from_garment(g)
+    if model.pinned.all():
+        raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
+    if source == "fit":
+        cloth, body, G = reconstructed_trajectory(av, n, first)
+    else:
+        cloth, body, G = true_trajectory(run, av, n, first)
+    faces = L.body_faces
+    model.body_proxy = body_proxy_faces(model, G, body, faces)
+    fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0
+    bframes = [BodyFrame(body[t], faces, G[t]) for t in range(n)]
+    fit = fit_material(model, bframes, cloth, 1.0 / fps, density=rho, init=start, iters=iters, progress=progress)
+    return {"material": asdict(fit.material), "fit": fit.to_json(), "trajectory": source, "frames": n,
+            "first_frame": first,
+            "density_held": rho, "fps": fps,
+            "note": "the areal density is held, not fitted: scaling density and stiffness together leaves the "
+                    "motion unchanged except through contact"}

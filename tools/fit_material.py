@@ -1,0 +1,85 @@
+#!/usr/bin/env python
+"""Fit the clothing's physical parameters to the reconstructed clothing motion (PICA Eq. 18).
+
+    python tools/fit_material.py RUN_DIR [--density RHO] [--iters N] [--frames N] [--first-frame K]
+                                 [--trajectory fit|truth] [--out FILE]
+
+RUN_DIR is the --out folder of tools/fit.py. The reconstructed clothing p^r_t is the fitted
+avatar's clothing at every training frame (Eq. 7); one implicit-Euler step of the classical
+stepper from (p^r_t, p^r_t - p^r_{t-1}) should land on p^r_{t+1}, and Levenberg-Marquardt with
+derivatives through the implicit step (implicit function theorem) fits the three
+stiffness-to-density ratios with the areal density held at --density (default the default
+material's): scaling density and stiffness together leaves the motion unchanged but for
+contact, so the motion cannot determine the density. --trajectory truth fits the synthetic
+subject's true garment motion instead (a check of the fit itself).
+
+Writes RUN_DIR/material.json (or --out): the material tools/animate.py and tools/evaluate.py
+use, with the fit's report (curvature per ratio, relative standard error, which ratios the
+motion does not determine). See docs/avatar.md.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", help="the --out folder of tools/fit.py")
+    ap.add_argument("--density", type=float, help="areal density held during the fit, kg/m^2 (default 0.2)")
+    ap.add_argument("--iters", type=int, default=8, help="Levenberg-Marquardt iterations at most (default 8)")
+    ap.add_argument("--frames", type=int, help="use only N frames (default all the fit used from --first-frame on)")
+    ap.add_argument("--first-frame", type=int, default=0, help="the first training frame used (default 0)")
+    ap.add_argument("--trajectory", default="fit", choices=("fit", "truth"),
+                    help="the reconstructed clothing (default) or the subject's true garment motion")
+    ap.add_argument("--out", help="where to write the material (default RUN_DIR/material.json)")
+    ap.add_argument("--subject", help="the subject folder, if it moved since the fit")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+
+    import torch
+
+    from pica_ti.avatar.material import fit_run_material
+    from pica_ti.avatar.run_dir import load_run
+    from pica_ti.errors import PicaError
+    from pica_ti.io import atomic_write_json, check_out_dir
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        if args.density is not None and not (math.isfinite(args.density) and args.density > 0):
+            raise PicaError(f"--density: expected a positive areal density in kg/m^2, got {args.density}")
+        if args.iters < 0 or (args.frames is not None and args.frames < 3):
+            raise PicaError(f"--iters must be >= 0 and --frames >= 3, got {args.iters} and {args.frames}")
+        run = load_run(args.run, args.subject)
+        out = Path(args.out) if args.out else run.material_file
+        check_out_dir(out.parent, "--out")
+        if out.exists() and out.is_dir():
+            raise PicaError(f"--out: {str(out)!r} is a folder, expected a .json file")
+        report = fit_run_material(run, density=args.density, iters=args.iters, frames=args.frames,
+                                  source=args.trajectory, progress=not args.quiet, first=args.first_frame)
+        atomic_write_json(out, report)
+    except KeyboardInterrupt:
+        print("interrupted: no material was written", file=sys.stderr)
+        return 130
+    except PicaError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    f, m = report["fit"], report["material"]
+    print(f"{args.run}: material from the {args.trajectory} trajectory ({f['steps']} steps), density held at "
+          f"{m['density']:g} kg/m^2: stretch {m['stretch']:.4g} N/m, shear {m['shear']:.4g} N/m, "
+          f"bending {m['bending']:.4g} N*m; one-step error {f['objective']['initial_rms_mm']:.3f} -> "
+          f"{f['objective']['final_rms_mm']:.3f} mm RMS in {f['iterations']} iterations")
+    for k in ("stretch", "shear", "bending"):
+        print(f"  {k}/density: relative standard error {f['relative_std_error'][k]:.3g}"
+              f"{'' if k in f['determined'] else '  (NOT determined by this motion)'}")
+    print(f"  {f['summary']}; the density is held, not fitted -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -143,6 +143,7 @@ def test_make_subject_resume_renders_only_what_is_missing(copy, monkeypatch):
         raise AssertionError("the simulation ran again")
 
     monkeypatch.setattr(pica_ti.sim.rollout, "run_scene", no_sim)
-    make_subject(load_scene("default"), copy, VIEWS, 1, SIZE, FRAMES, supersample=2, progress=False, resume=True)
+    make_subject(load_scene("default"), copy, VIEWS, 1, SIZE, FRAMES, supersample=2, progress=False, resume=True,
+                 test_motions=["spin"])  # the settings tiny_subject was made with
     assert (copy / "images" / "cam01" / "0002.png").read_bytes() == want
     assert load_subject(copy).frames == FRAMES

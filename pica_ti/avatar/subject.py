@@ -196,17 +196,8 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
         if not 1 <= frames <= T:
             raise SubjectError(f"{root}: asked for {frames} frames, the subject has {T}")
         T = frames
-    sel = list(all_views) if views is None else list(views)
-    for v in sel:
-        if v not in all_views:
-            raise SubjectError(f"{mf}: no view named {v!r} (views: {', '.join(all_views)})")
+    sel, cams = load_cameras(root, views)
     cf = root / "cameras.json"
-    cams_d = _read_json(cf)
-    cams = []
-    for v in sel:
-        if v not in cams_d:
-            raise SubjectError(f"{cf}: view {v!r} is listed in subject.json but has no camera")
-        cams.append(_camera(cams_d[v], f"{cf}: {v}"))
     rotvec, root_tr, bones = _load_poses(root / "poses.npz", meta["frames"])
     H, W = cams[0].height, cams[0].width
     for v, c in zip(sel, cams):

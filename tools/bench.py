@@ -4,7 +4,8 @@
     python tools/bench.py --out bench.json [--quick] [--only cloth|splat|animate|newton] [--sizes 1k,5k] [--settings implicit,neural]
                           [--run FIT_DIR]
 
-``--only animate`` times the physics-integrated avatar (LBS body, simulated clothing, Gaussians,
+``--only material`` fits the cloth material back from true trajectories of three materials
+(pica_ti/bench/material.py; runs only when asked for, about 8 minutes). ``--only animate`` times the physics-integrated avatar (LBS body, simulated clothing, Gaussians,
 splatting) at 512x512 with one camera, split per part (pica_ti/bench/animate.py); ``--run``
 times a fitted avatar instead of the default scene's.
 
@@ -35,7 +36,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
-    ap.add_argument("--only", choices=("cloth", "splat", "animate", "newton"),
+    ap.add_argument("--only", choices=("cloth", "splat", "animate", "material", "newton"),
                     help="one benchmark; 'newton' (the optional Newton VBD/XPBD side-by-side) runs only when named")
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
     ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
@@ -93,6 +94,15 @@ def main(argv=None) -> int:
               f"{a['width']}x{a['height']}, 1 camera, {a['timed_frames']} timed frames; floor {a['floor_fps']} fps):")
         print(table(a["rows"], ["stepper", "body_ms", "cloth_ms", "gaussians_ms", "render_ms", "total_ms", "fps",
                                 "meets_floor"]))
+    if args.only == "material":
+        from pica_ti.bench.material import run_material_benchmark
+
+        result["material"] = r = run_material_benchmark(quick=args.quick)
+        rows = [{"subject": x["subject"], **{f"{k}_err_%": 100 * v for k, v in x["ratio_error"].items()},
+                 "rms_mm_initial": x["rms_mm_initial"], "rms_mm_final": x["rms_mm_final"], "iterations": x["iterations"]}
+                for x in r["rows"]]
+        print(table(rows, ["subject", "stretch_err_%", "shear_err_%", "bending_err_%", "rms_mm_initial",
+                           "rms_mm_final", "iterations"]))
     atomic_write_json(args.out, result)
     print(f"-> {args.out}")
     return 0

@@ -108,7 +108,7 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
                             "or choose another --out")
         if prev != key:
             raise PicaError(f"{out}: holds a subject made with other settings; --resume needs the same "
-                            "scene, --views, --holdout, --size and --frames")
+                            "scene, --views, --holdout, --size, --frames and --test-motion")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(state_file, {"key": key})
     body = scene.build_body()

@@ -129,11 +129,15 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
     r = subprocess.run(base + ["--out", str(tmp_path / "full")], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     part = tmp_path / "part"
-    delay = float(np.random.default_rng(4).uniform(8.0, 14.0))
-    rc, err = _sigint_after(base + ["--out", str(part)], delay)
+    # timed from the moment fit.py creates its folder: on this VM the 40 steps run from about
+    # 2 s to 6 s after it (a delay from the start finished before the signal in a quiet CI run)
+    delay = float(np.random.default_rng(4).uniform(3.5, 5.0))
+    rc, err = _sigint_after(base + ["--out", str(part)], delay, once=part)
     if rc == 0:
-        pytest.skip(f"the fit finished within {delay:.1f} s: nothing was interrupted")
+        pytest.skip(f"the fit finished within {delay:.1f} s of its folder appearing: nothing was interrupted")
     assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)
+    if not (part / "checkpoint.pt").is_file():
+        pytest.skip(f"interrupted {delay:.1f} s after the folder appeared, before the first step")
     done = torch.load(part / "checkpoint.pt", weights_only=False)["iteration"]
     r = subprocess.run(base + ["--out", str(part), "--resume"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr

@@ -48,11 +48,11 @@ def test_view_direction_is_canonicalised_by_each_gaussian_rotation(avatar):
         g = av.gaussians(0, cam.center)
         R = g["rotmats"]
         assert torch.allclose(R.transpose(1, 2) @ R, torch.eye(3).expand_as(R), atol=1e-4)  # f32 slivers
-        seen = {}
+        seen = {"d": []}
         orig = av.colour.forward
 
-        def spy(feats, pose, t, view_dir):
-            seen["d"] = view_dir
+        def spy(feats, pose, t, view_dir):  # called once per layer (body, then clothing)
+            seen["d"].append(view_dir)
             return orig(feats, pose, t, view_dir)
 
         av.colour.forward = spy
@@ -60,6 +60,7 @@ def test_view_direction_is_canonicalised_by_each_gaussian_rotation(avatar):
             av.gaussians(0, cam.center)
         finally:
             av.colour.forward = orig
+        seen["d"] = torch.cat(seen["d"])
         d = g["means"] - torch.as_tensor(cam.center, dtype=torch.float32)
         d = d / d.norm(dim=1, keepdim=True)
         want = torch.einsum("gij,gi->gj", R, d)

@@ -138,19 +138,29 @@ class Avatar(nn.Module):
         from camera_center (3,) m (Eq. 4-6, 8-9); ``frame``: the training frame whose embedding
         the colour MLP gets, or None for a frame it never saw (the mean embedding). Keys as
         :meth:`gaussians`."""
+        return concat_gaussians([self.layer_gaussians("body", body_v, pose, camera_center, frame),
+                                 self.layer_gaussians("clothing", cloth_v, pose, camera_center, frame)])
+
+    def layer_gaussians(self, layer: str, verts, pose, camera_center, frame: int | None = None) -> dict:
+        """The Gaussians of one layer ("body" on (V,3) or "clothing" on (Nc,3) posed vertices,
+        m), coloured by this avatar's colour MLP: keys as :meth:`gaussians`. Virtual try-on
+        puts one avatar's clothing layer beside another's body layer (pica_ti.avatar.tryon)."""
         Gb = self.layout_b.count
-        s2, s3 = self.log_s2.exp(), self.log_s3.exp()
-        body_v = torch.as_tensor(body_v, dtype=s2.dtype)
-        cloth_v = torch.as_tensor(cloth_v, dtype=s2.dtype)
-        mb, sb, Rb = mesh_gaussians(body_v, self.body_faces, self.layout_b, s2[:Gb], s3[:Gb], self.offset_n[:Gb])
-        mc, sc, Rc = mesh_gaussians(cloth_v, self.cloth_faces, self.layout_c, s2[Gb:], s3[Gb:], self.offset_n[Gb:])
-        means, scales, R = torch.cat([mb, mc]), torch.cat([sb, sc]), torch.cat([Rb, Rc])
+        if layer == "body":
+            sl, faces, layout = slice(0, Gb), self.body_faces, self.layout_b
+        elif layer == "clothing":
+            sl, faces, layout = slice(Gb, None), self.cloth_faces, self.layout_c
+        else:
+            raise PicaError(f"layer: expected 'body' or 'clothing', got {layer!r}")
+        s2, s3 = self.log_s2[sl].exp(), self.log_s3[sl].exp()
+        verts = torch.as_tensor(verts, dtype=s2.dtype)
+        means, scales, R = mesh_gaussians(verts, faces, layout, s2, s3, self.offset_n[sl])
         d = means - torch.as_tensor(np.asarray(camera_center), dtype=means.dtype)
         d = d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)
         d_local = torch.einsum("gji,gj->gi", R, d)     # Eq. 9: R_i^T d
-        col = self.colour(self.features, torch.as_tensor(pose, dtype=means.dtype), frame, d_local)
-        return {"means": means, "scales": scales, "rotmats": R, "opacity_logits": self.opacity_logits,
-                "colours": col, "labels": self.labels}
+        col = self.colour(self.features[sl], torch.as_tensor(pose, dtype=means.dtype), frame, d_local)
+        return {"means": means, "scales": scales, "rotmats": R, "opacity_logits": self.opacity_logits[sl],
+                "colours": col, "labels": self.labels[sl]}
 
     def render(self, t: int, camera, background=None, posed=None) -> RenderOutput:
         """Splat frame t into one camera (pica_ti.cameras.Camera); see pica_ti.splat.render."""
@@ -169,6 +179,11 @@ class Avatar(nn.Module):
         return {"config": asdict(self.cfg), "body_source": self.body.source, "phenotype": self.phenotype, "frames": self.frames,
                 "k_body": self.k_body.numpy(), "k_cloth": self.k_cloth.numpy(),
                 "cloth_pinned": np.asarray(self.cloth_pinned, np.int64)}
+
+
+def concat_gaussians(parts: list[dict]) -> dict:
+    """One Gaussian set from several :meth:`Avatar.layer_gaussians` dicts (same keys)."""
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
 def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, train_views=None,

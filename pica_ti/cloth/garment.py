@@ -41,6 +41,8 @@ class Garment:
     skin_weights: np.ndarray
     material: Material = field(default_factory=Material)
     edge_length: float = 0.0
+    #: what placing it on the body did (pica_ti.cloth.placement.PlacementReport), or None
+    placement: object = None
 
     @property
     def num_vertices(self) -> int:
@@ -120,11 +122,46 @@ def _smooth(v: np.ndarray, f: np.ndarray, iters: int, lam: float = 0.5, fixed: n
     return v
 
 
-def _top_loop(v: np.ndarray, f: np.ndarray, where: str) -> np.ndarray:
+def _winds_around(loop_xz: np.ndarray, axis_xz: np.ndarray) -> bool:
+    """Whether the closed polyline loop_xz (L,2) winds around the point axis_xz (2,)."""
+    d = loop_xz - axis_xz
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    turn = np.diff(np.concatenate([ang, ang[:1]]))
+    turn = (turn + np.pi) % (2 * np.pi) - np.pi
+    return abs(turn.sum()) > np.pi  # +-2 pi around it, 0 beside it
+
+
+#: m: a loop chosen by ``pins: top`` may rise and fall by at most this much (a waistband or
+#: collar is level; a loop that also runs round an armhole is not)
+TOP_LOOP_MAX_SPAN = 0.2
+
+
+def top_loop(v: np.ndarray, f: np.ndarray, body: BodyModel | None, where: str) -> np.ndarray:
+    """The vertex indices (L,) of the boundary loop ``pins: top`` pins: the highest (by mean
+    height) of the loops that go around the body's vertical axis (a waistband or collar;
+    sleeve and trouser hems go around a limb beside it); with no body, or when no loop goes
+    around it, the highest loop. MeshError naming ``where`` when there is no boundary, or
+    when the chosen loop rises and falls by more than TOP_LOOP_MAX_SPAN (a collar merged
+    with the armholes: pin by index, or ``pins: none``)."""
     loops = mesh_ops.boundary_loops(f)
     if not loops:
         raise MeshError(f"{where}: garment has no boundary, so no waistband or collar to pin")
-    return max(loops, key=lambda L: v[L, 1].mean())
+    around = loops
+    if body is not None:
+        bv = body.rest_vertices.numpy().astype(np.float64)
+        try:
+            core = bv[body.part_mask("torso", "pelvis").numpy()]
+        except (AttributeError, ValueError, IndexError):
+            core = bv
+        axis = (core if len(core) else bv)[:, [0, 2]].mean(0)
+        around = [L for L in loops if _winds_around(v[L][:, [0, 2]], axis)] or loops
+    best = max(around, key=lambda L: v[L, 1].mean())
+    span = float(np.ptp(v[best, 1]))
+    if span > TOP_LOOP_MAX_SPAN:
+        raise MeshError(f"{where}: pins: top found the boundary loop of vertex {int(best[0])} ({len(best)} vertices), "
+                        f"but it rises and falls by {100 * span:.0f} cm (a waistband or collar is level, at most "
+                        f"{100 * TOP_LOOP_MAX_SPAN:.0f} cm): give the pins by index, or pins: none")
+    return best
 
 
 # ---------------------------------------------------------------- templates
@@ -240,29 +277,51 @@ def transfer_weights(points: np.ndarray, body: BodyModel) -> np.ndarray:
     return (out / out.sum(1, keepdims=True)).astype(np.float32)
 
 
+PIN_MODES = ("top", "none")
+
+
 def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body: BodyModel,
-                   material: Material, edge_length: float | None, pins, where: str) -> Garment:
-    """Remesh (when ``edge_length``), clear the body, pick pins, transfer weights."""
+                   material: Material, edge_length: float | None, pins, where: str,
+                   vertex_map: np.ndarray | None = None) -> Garment:
+    """Remesh (when ``edge_length``), place it outside the body
+    (:func:`pica_ti.cloth.placement.place_on_body`; the placed mesh is its rest shape),
+    pick pins, transfer weights. pins: "top" (:func:`top_loop`), "none" (held by contact
+    and friction alone) or vertex indices into the given mesh (through ``vertex_map``,
+    input index -> mesh index, when the mesh was repaired)."""
+    from pica_ti.cloth.placement import place_on_body
+
     mesh_ops.validate_mesh(v, f, where=where)
     if edge_length:
         v, f = remesh_isotropic(v, f, edge_length, where=where)
-    q = TriangleMeshQuery(body.rest_vertices.numpy(), body.faces.numpy())
-    v = push_out_of_body(v, q, MIN_CLEARANCE)
+    v, report = place_on_body(v, f, body.rest_vertices.numpy(), body.faces.numpy(), body.bone_heads.numpy(),
+                              body.parents.numpy(), MIN_CLEARANCE, material, where=where)
     mesh_ops.validate_mesh(v, f, where=where)
-    if pins is None or pins == "top":
-        pinned = _top_loop(v, f, where)
+    if isinstance(pins, str):
+        if pins not in PIN_MODES:
+            raise SceneError(f"{where}.pins: expected 'top', 'none' or a list of vertex indices, got {pins!r}")
+        pinned = top_loop(v, f, body, where) if pins == "top" else np.zeros(0, np.int64)
+    elif pins is None:
+        pinned = top_loop(v, f, body, where)
     else:
-        pinned = np.asarray(pins, dtype=np.int64)
-        bad = np.nonzero((pinned < 0) | (pinned >= len(v)))[0]
+        given = np.asarray(pins, dtype=np.int64).reshape(-1)
+        n_in = len(v) if vertex_map is None else len(vertex_map)
+        bad = np.nonzero((given < 0) | (given >= n_in))[0]
         if len(bad):
-            raise SceneError(f"{where}.pins[{bad[0]}] = {pinned[bad[0]]} is not a vertex index in [0, {len(v)})")
+            raise SceneError(f"{where}.pins[{bad[0]}] = {given[bad[0]]} is not a vertex index in [0, {n_in})")
+        pinned = given if vertex_map is None else vertex_map[given]
+        gone = np.nonzero(pinned < 0)[0]
+        if len(gone):
+            raise SceneError(f"{where}.pins[{gone[0]}] = {given[gone[0]]}: that vertex was dropped by the mesh repair "
+                             f"(unreferenced)")
     w = transfer_weights(v, body)
-    return Garment(name, template, v, f, np.unique(pinned), w, material, edge_length or 0.0)
+    return Garment(name, template, v, f, np.unique(pinned), w, material, edge_length or 0.0, report)
 
 
 def make_template(template: str, body: BodyModel, params: dict | None = None, material: Material | None = None,
-                  name: str | None = None, phenotype: dict | None = None, where: str | None = None) -> Garment:
-    """Build garment ``template`` (one of TEMPLATES) around ``body``.
+                  name: str | None = None, phenotype: dict | None = None, where: str | None = None,
+                  pins: str = "top") -> Garment:
+    """Build garment ``template`` (one of TEMPLATES) around ``body``, pinned at its top loop
+    (``pins="top"``) or held by contact alone (``pins="none"``).
 
     ``phenotype`` is the Anny phenotype of the body, used to cut t-shirts and pants from the
     fine Anny mesh of the same person. Parameters: see TEMPLATE_DEFAULTS.
@@ -274,7 +333,7 @@ def make_template(template: str, body: BodyModel, params: dict | None = None, ma
     else:
         v, f = _cut_garment(body, p, template, where, phenotype or {})
     return finish_garment(name or template, template, v, f, body, material or Material(), p["edge_length"],
-                          "top", where)
+                          pins, where)
 
 
 def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Material | None = None,

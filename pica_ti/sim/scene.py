@@ -176,7 +176,7 @@ class Scene:
                 out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where))
             else:
                 out.append(make_template(g.template, body, g.params, g.material, g.name,
-                                         phenotype=self.body["phenotype"], where=g.where))
+                                         phenotype=self.body["phenotype"], where=g.where, pins=g.pins or "top"))
         return out
 
     def build_motion(self, frames: int | None = None):
@@ -316,9 +316,14 @@ def load_scene(path: str | Path) -> Scene:
         mesh = pins = edge = None
         params = {}
         if template:
-            for k in ("pins", "edge_length"):
-                if g.has(k):
-                    raise g.err(k, "applies to 'mesh' garments only (templates take params.edge_length)")
+            if g.has("edge_length"):
+                raise g.err("edge_length", "applies to 'mesh' garments only (templates take params.edge_length)")
+            pins = g.raw("pins", "top")
+            if pins == []:
+                pins = "none"
+            if pins not in ("top", "none"):
+                raise g.err("pins", f"a template is pinned at its top loop ('top') or held by contact alone ('none'); "
+                                    f"got {pins!r}")
             from pica_ti.cloth.garment import template_params
 
             params = g.mapping("params")
@@ -328,11 +333,13 @@ def load_scene(path: str | Path) -> Scene:
                 raise g.err("params", "applies to templates only")
             mesh = g.file_path("mesh", base, (".obj", ".ply"))
             pins = g.raw("pins", "top")
-            if pins != "top":
-                if not isinstance(pins, list) or not pins or not all(isinstance(x, int) and not isinstance(x, bool) for x in pins):
-                    raise g.err("pins", f"expected 'top' or a non-empty list of vertex indices, got {pins!r}")
+            if pins == []:
+                pins = "none"
+            if pins not in ("top", "none"):
+                if not isinstance(pins, list) or not all(isinstance(x, int) and not isinstance(x, bool) for x in pins):
+                    raise g.err("pins", f"expected 'top', 'none' or a list of vertex indices, got {pins!r}")
             edge = g.number("edge_length", 0.0, 0.0) or None
-            if edge and pins != "top":
+            if edge and isinstance(pins, list):
                 raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
                                            "given by index (use pins: top)")
         gstep = g.string("stepper", None, tuple(sorted(STEPPERS))) if g.has("stepper") else None

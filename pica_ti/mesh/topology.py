@@ -73,7 +73,7 @@ def _half_edge_pairs(faces: np.ndarray):
     return order[:-1][same], order[1:][same], key, n
 
 
-def _corner_fans(faces: np.ndarray):
+def corner_fans(faces: np.ndarray):
     """Label the corners (3F,) of ``faces`` by vertex fan.
 
     Two corners at the same vertex are in the same fan when their faces share an
@@ -315,7 +315,7 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray, where: str,
         a, b = int(k[j] // n), int(k[j] % n)
         raise MeshError(f"{where}: edge ({a}, {b}) is used by {int(cnt[j])} faces; "
                         f"expected at most 2 (non-manifold edge)")
-    labels, cv, label_vertex = _corner_fans(f)
+    labels, cv, label_vertex = corner_fans(f)
     fans = np.bincount(label_vertex, minlength=v.shape[0])
     if (fans > 1).any():
         i = int(np.flatnonzero(fans > 1)[0])
@@ -408,7 +408,7 @@ def clean_submesh(vertices: np.ndarray, faces: np.ndarray, where: str
             f = f[~over]
             continue
         # bowties: keep the fan with the most corners at every non-manifold vertex
-        labels, cv, label_vertex = _corner_fans(f)
+        labels, cv, label_vertex = corner_fans(f)
         fans = np.bincount(label_vertex, minlength=v.shape[0])
         if (fans > 1).any():
             size = np.bincount(labels)

@@ -93,11 +93,12 @@ def test_bad_garment_meshes(body, tmp_path):
     p.write_text("".join(f"v {a} {b} {c}\n" for a, b, c in vn) + "".join(f"f {a+1} {b+1} {c+1}\n" for a, b, c in f))
     with pytest.raises(MeshError, match="nan.obj.*vertex 2"):
         load_garment_mesh(p, body, pins="top")
-    # zero-area face
+    # a zero-area face is repaired (dropped) and reported, not refused (a sheet beside the body)
     p = tmp_path / "zero.obj"
-    _write_obj(p, v, np.array([[0, 1, 2], [0, 4, 3]]))  # 0, 4, 3 are collinear
-    with pytest.raises(MeshError, match="zero.obj.*face 1"):
-        load_garment_mesh(p, body, pins="top")
+    _write_obj(p, v + [2.0, 0, 0], np.array([[0, 1, 2], [0, 4, 3]]))  # 0, 4, 3 are collinear
+    g = load_garment_mesh(p, body, pins="top")
+    assert len(g.faces) == 1 and g.repair.dropped_degenerate_faces == 1
+    assert "1 zero-area" in g.repair.summary() or "degenerate" in g.repair.summary()
     # non-manifold: an edge shared by three faces
     v3 = np.vstack([v, [[0.5, 2.0, 0.0]]])
     p = tmp_path / "nonmanifold.obj"

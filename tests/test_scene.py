@@ -191,12 +191,15 @@ def test_motion_file_with_wrong_bone_count(tmp_path):
 
 
 def test_bad_garment_mesh_in_scene(tmp_path):
-    v = np.array([[0, 1, 0], [1, 1, 0], [0, 1, 1], [0.5, 1, 0]], float)
-    lines = "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "f 1 2 3\nf 1 4 2\n"  # face 1 is degenerate
+    v = np.array([[0, 1, 0], [1, 1, 0], [0, 1, 1], [0.5, 2, 0], [0.5, 0, 0]], float)
+    # edge 1-2 (file numbering) is shared by three faces: no repair can make that a surface
+    lines = "".join(f"v {a} {b} {c}\n" for a, b, c in v) + "f 1 2 3\nf 2 1 4\nf 1 2 5\n"
     (tmp_path / "flat.obj").write_text(lines)
     scene = load_scene(write(tmp_path, variant(("garments",), [{"mesh": "flat.obj"}])))
-    with pytest.raises(MeshError, match=r"flat.obj.*face 1"):
+    with pytest.raises(MeshError, match=r"garments\[0\]: .*flat.obj: edge between input vertices 0 and 1 is used by 3 faces"):
         scene.build_garments()
+    with pytest.raises(SceneError, match=r"garments\[0\].units: expected one of m, cm"):
+        load_scene(write(tmp_path, variant(("garments",), [{"mesh": "flat.obj", "units": "furlong"}])))
     d = variant(("garments",), [{"mesh": "flat.obj", "pins": [0], "edge_length": 0.02}])
     with pytest.raises(SceneError, match="cannot be combined with pins"):
         load_scene(write(tmp_path, d))

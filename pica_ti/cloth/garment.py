@@ -43,6 +43,8 @@ class Garment:
     edge_length: float = 0.0
     #: what placing it on the body did (pica_ti.cloth.placement.PlacementReport), or None
     placement: object = None
+    #: what reading its mesh file repaired (pica_ti.mesh.repair.RepairReport), or None
+    repair: object = None
 
     @property
     def num_vertices(self) -> int:
@@ -337,22 +339,21 @@ def make_template(template: str, body: BodyModel, params: dict | None = None, ma
 
 
 def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Material | None = None,
-                      name: str | None = None, edge_length: float | None = None, where: str | None = None) -> Garment:
-    """A garment from an OBJ/PLY file in the body's rest pose; ``pins`` a list of vertex
-    indices or ``"top"`` (the highest boundary loop); optional remeshing to ``edge_length``."""
-    import trimesh
+                      name: str | None = None, edge_length: float | None = None, where: str | None = None,
+                      units="m", up: str = "y") -> Garment:
+    """A garment from a mesh file (OBJ, PLY, STL, OFF, glTF/GLB) in the body's rest pose,
+    read and repaired by :func:`pica_ti.mesh.repair.read_mesh` (``units`` "m", "cm", "mm",
+    "in" or metres per unit; ``up`` the file's up axis), optionally remeshed to
+    ``edge_length``, then placed outside the body (:func:`finish_garment`). ``pins``: vertex
+    indices of the file, "top" (:func:`top_loop`) or "none". The repair report is kept in
+    ``Garment.repair``."""
+    from pica_ti.mesh.repair import read_mesh
 
     path = Path(path)
     where = where or str(path)
-    if not path.is_file():
-        raise SceneError(f"{where}: garment mesh file {str(path)!r} does not exist")
-    if path.suffix.lower() not in (".obj", ".ply"):
-        raise SceneError(f"{where}: garment mesh {str(path)!r} must be .obj or .ply")
-    try:
-        m = trimesh.load(path, process=False, force="mesh")
-    except Exception as e:  # noqa: BLE001
-        raise SceneError(f"{where}: cannot read {str(path)!r} ({e})") from None
-    v = np.asarray(m.vertices, dtype=np.float64)
-    f = np.asarray(m.faces, dtype=np.int64)
-    mesh_ops.validate_mesh(v, f, where=str(path))
-    return finish_garment(name or path.stem, "mesh", v, f, body, material or Material(), edge_length, pins, where)
+    # a scene's garment is named by its key path; the mesh file is named too
+    v, f, report = read_mesh(path, units=units, up=up, where=where if str(path) in where else f"{where}: {path}")
+    g = finish_garment(name or path.stem, "mesh", v, f, body, material or Material(), edge_length, pins, where,
+                       vertex_map=report.vertex_map)
+    g.repair = report
+    return g

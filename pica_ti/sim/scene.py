@@ -132,6 +132,8 @@ class GarmentSpec:
     material: "object"
     where: str
     stepper: str | None = None
+    units: object = "m"
+    up: str = "y"
 
 
 @dataclass
@@ -173,7 +175,8 @@ class Scene:
         out = []
         for g in self.garments:
             if g.mesh is not None:
-                out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where))
+                out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where,
+                                             units=g.units, up=g.up))
             else:
                 out.append(make_template(g.template, body, g.params, g.material, g.name,
                                          phenotype=self.body["phenotype"], where=g.where, pins=g.pins or "top"))
@@ -304,7 +307,7 @@ def load_scene(path: str | Path) -> Scene:
     for i, gd in enumerate(graw):
         w = f"garments[{i}]"
         g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material",
-                                  "stepper"))
+                                  "stepper", "units", "up"))
         if g.has("template") == g.has("mesh"):
             raise SceneError(f"{file}: {w}: give exactly one of 'template' or 'mesh'")
         template = g.string("template", None, TEMPLATES) if g.has("template") else None
@@ -315,7 +318,11 @@ def load_scene(path: str | Path) -> Scene:
         mat = Material.from_dict(g.mapping("material"), f"{file}: {w}.material")
         mesh = pins = edge = None
         params = {}
+        units, up = "m", "y"
         if template:
+            for k in ("units", "up"):
+                if g.has(k):
+                    raise g.err(k, "applies to 'mesh' garments only")
             if g.has("edge_length"):
                 raise g.err("edge_length", "applies to 'mesh' garments only (templates take params.edge_length)")
             pins = g.raw("pins", "top")
@@ -331,7 +338,15 @@ def load_scene(path: str | Path) -> Scene:
         else:
             if g.has("params"):
                 raise g.err("params", "applies to templates only")
-            mesh = g.file_path("mesh", base, (".obj", ".ply"))
+            from pica_ti.mesh.repair import MESH_SUFFIXES, UNITS, UP_ROTATIONS
+
+            mesh = g.file_path("mesh", base, tuple(MESH_SUFFIXES))
+            units = g.raw("units", "m")
+            if not (isinstance(units, str) and units in UNITS) and \
+                    (isinstance(units, bool) or not isinstance(units, (int, float)) or not units > 0):
+                raise g.err("units", f"expected one of {', '.join(UNITS)} or a positive number of metres per unit, "
+                                     f"got {units!r}")
+            up = g.string("up", "y", tuple(k for k in UP_ROTATIONS))
             pins = g.raw("pins", "top")
             if pins == []:
                 pins = "none"
@@ -343,7 +358,7 @@ def load_scene(path: str | Path) -> Scene:
                 raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
                                            "given by index (use pins: top)")
         gstep = g.string("stepper", None, tuple(sorted(STEPPERS))) if g.has("stepper") else None
-        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep))
+        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep, units, up))
 
     m = _Reader(top.raw("motion", {"name": "rest"}), file, "motion", ("name", "file", "params", "speed"))
     if m.has("name") == m.has("file"):

@@ -30,6 +30,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="subject folder to write")
     ap.add_argument("--test-motion", default="", help="motions the fit never sees, comma-separated (e.g. "
                     "run,spin): also simulated and rendered into DIR/test/NAME/ with ground truth")
+    ap.add_argument("--garment-hue", type=int, default=0, help="the garment's colour: 0 blue (default), 1 red, "
+                    "2 green (to tell two subjects' garments apart in a try-on)")
     ap.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -51,7 +53,8 @@ def main(argv=None) -> int:
         scene = load_scene(args.scene)
         meta = make_subject(scene, args.out, args.views, args.holdout, parse_size(args.size), args.frames,
                             args.supersample, resume=args.resume, progress=not args.quiet,
-                            test_motions=[m.strip() for m in args.test_motion.split(",") if m.strip()])
+                            test_motions=[m.strip() for m in args.test_motion.split(",") if m.strip()],
+                            garment_hue=args.garment_hue)
     except KeyboardInterrupt:
         print(f"interrupted: frames written so far are kept in {args.out}; run again with --resume", file=sys.stderr)
         return 130

@@ -242,26 +242,36 @@ def simulate_avatar(av: Avatar, motion: Motion, material: Material, stepper_name
             "cloth_seconds": list(roll.step_times)}
 
 
-def animate(av: Avatar, motion: Motion, material: Material, cams: list[Camera], out, stepper_name: str = "classical",
+def animate(av: Avatar, motion: Motion, material: Material, cams: list[Camera], out, *args, **kwargs) -> dict:
+    """Animate ``av`` through ``motion`` into the folder ``out`` (:func:`animate_sim`, whose
+    arguments it takes); returns the metrics dict."""
+    return animate_sim(av, motion, material, cams, out, *args, **kwargs)[0]
+
+
+def animate_sim(av: Avatar, motion: Motion, material: Material, cams: list[Camera], out, stepper_name: str = "classical",
             frames: int | None = None, fps: float = 30.0, view_names: list[str] | None = None, background=None,
-            progress: bool = True, extra_metrics: dict | None = None, start: str = "reconstruction") -> dict:
+            progress: bool = True, extra_metrics: dict | None = None, start: str = "reconstruction",
+            layers: AvatarLayers | None = None, renderer=None) -> dict:
     """Animate ``av`` through ``motion`` and write into the folder ``out`` (which must exist):
     frames/VIEW_TTTT.png, VIEW.mp4 per camera, meshes.xdmf (body and clothing per frame)
     and metrics.json (ms per frame split into body, cloth, gaussians and render; per-frame
-    penetration and stretch of the clothing). Returns the metrics dict."""
+    penetration and stretch of the clothing). Returns the metrics dict and the
+    :func:`simulate_avatar` dict (trajectories). ``layers`` (default
+    :func:`avatar_layers` of ``av`` from ``start``) and ``renderer`` (default ``av``: anything
+    with ``gaussians_at`` and ``render_gaussians``) are what virtual try-on replaces."""
     from pica_ti.io import atomic_write_json, write_png, write_xdmf_sequence
 
     out = Path(out)
     names = view_names or [f"cam{i:02d}" for i in range(len(cams))]
     sim = simulate_avatar(av, motion, material, stepper_name, frames, fps, progress=progress,
-                          layers=avatar_layers(av, start))
+                          layers=layers or avatar_layers(av, start))
     n = len(sim["body_x"])
     (out / "frames").mkdir(parents=True, exist_ok=True)
     W, H = cams[0].width, cams[0].height
     videos = VideoWriters(out, names, fps, (W, H))
     tg, tr = [], []
     try:
-        for t, imgs, _, sg, sr in render_frames(av, sim["body_x"], sim["cloth_x"], sim["poses"], cams, background,
+        for t, imgs, _, sg, sr in render_frames(renderer or av, sim["body_x"], sim["cloth_x"], sim["poses"], cams, background,
                                                 progress=progress):
             tg.append(sg)
             tr.append(sr)
@@ -280,7 +290,7 @@ def animate(av: Avatar, motion: Motion, material: Material, cams: list[Camera], 
     metrics["start"] = start
     metrics.update(extra_metrics or {})
     atomic_write_json(out / "metrics.json", metrics)
-    return metrics
+    return metrics, sim
 
 
 def _ms(xs) -> float | None:

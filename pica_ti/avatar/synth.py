@@ -79,7 +79,7 @@ def material_record(garments) -> dict:
 
 def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], frames: int,
                  supersample: int = 2, resume: bool = False, progress: bool = True,
-                 test_motions=()) -> dict:
+                 test_motions=(), garment_hue: int = 0) -> dict:
     """Simulate ``scene`` for ``frames`` frames and write a subject folder at ``out`` with
     ``views`` cameras (``holdout`` of them held out) at ``size`` = (W, H) pixels. Returns the
     subject.json contents. With ``resume``, frames already on disk from the same settings are
@@ -87,7 +87,9 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
 
     ``test_motions``: procedural motion names also simulated and rendered, from the same
     cameras and start, into ``out/test/NAME/`` (each a subject folder of its own, with gt/),
-    for evaluating novel motions the fit never sees."""
+    for evaluating novel motions the fit never sees. ``garment_hue``: the first garment's
+    colour in the rasterizer's palette (0 blue, 1 red, 2 green; later garments take the next
+    ones), so that two subjects' garments can be told apart (virtual try-on)."""
     from dataclasses import replace
 
     from pica_ti.sim.rollout import run_scene
@@ -99,7 +101,8 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
     if len(scene.garments) == 0:
         raise PicaError(f"{scene.file}: a subject needs at least one garment (the clothing layer)")
     hold = holdout_indices(views, holdout)
-    key = _key(scene, views, holdout, tuple(size), frames, supersample, test_motions)
+    key = _key(scene, views, holdout, tuple(size), frames, supersample, test_motions) + \
+        (f"-hue{garment_hue}" if garment_hue else "")
     state_file = out / ".make_subject.json"
     if out.exists() and any(out.iterdir()):
         prev = json.loads(state_file.read_text()).get("key") if state_file.is_file() else None
@@ -151,7 +154,7 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
     for t in tqdm(todo, desc="rasterize", unit="frame", disable=not progress):
         ms = [ShadedMesh(body_x[t], bf, rest_b, 0, 0)]
         for k, g in enumerate(garments):
-            ms.append(ShadedMesh(cloth_x[g.name][t], g.faces, g.rest_vertices, k + 1, 1))
+            ms.append(ShadedMesh(cloth_x[g.name][t], g.faces, g.rest_vertices, k + 1 + garment_hue, 1))
         for n, cam in zip(names, cams):
             rgb, mask, label = shade_meshes(ms, cam, supersample, BACKGROUND)
             # labels stored no larger than the mask so that 8-bit rounding keeps label <= mask
@@ -163,13 +166,13 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
     for name in test_motions:
         test_scene = replace(scene, motion={"name": name, "file": None, "params": {}, "speed": 1.0})
         make_subject(test_scene, out / "test" / name, views, holdout, size, frames, supersample, resume=resume,
-                     progress=progress)
+                     progress=progress, garment_hue=garment_hue)
     g0 = scene.garments[0]
     meta = {"format": FORMAT, "version": VERSION, "frames": frames, "fps": scene.fps, "views": names,
             "holdout": [names[i] for i in hold], "background": list(BACKGROUND),
             "motion": scene.motion.get("name") or str(scene.motion.get("file")), "test_motions": test_motions,
             "body": {"model": "anny", "topology": scene.body["topology"], "phenotype": scene.body["phenotype"]},
-            "garment": {"name": g0.name, "template": g0.template, "params": g0.params},
+            "garment": {"name": g0.name, "template": g0.template, "params": g0.params, "hue": garment_hue},
             "source": {"scene": str(scene.file), "renderer": "pica_ti.avatar.raster", "supersample": supersample,
                        "simulation": sim}}
     atomic_write_json(out / "subject.json", meta)

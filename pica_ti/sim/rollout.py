@@ -80,23 +80,29 @@ class Rollout:
         return ClothState(self.x[name][t].copy(), self.v[name][t].copy())
 
 
-def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None, force: str | None = None) -> Setup:
+def prepare(scene: Scene, frames: int | None = None, stepper: str | None = None, force: str | None = None,
+            garments: list | None = None) -> Setup:
     """Build ``scene`` for ``frames`` frames (default: the scene's). A garment runs ``force``
     if given (every garment the same stepper: comparisons, benchmarks), else its own
     ``stepper`` key, else ``stepper`` (e.g. tools/simulate.py --stepper), else the scene's.
     Only what the scene contains is built: no garments means no cloth; a garment that LBS
     serves gets no collision proxy and starts at its skinned position; simulated cloth that
     starts inside the body or within its clearance is pushed out first (a motion need not
-    start at the rest pose the garment was fitted to)."""
+    start at the rest pose the garment was fitted to). ``garments`` (Garments in the rest pose
+    of the scene's body) replace the scene's own (virtual try-on: tools/tryon.py --scene); each
+    runs ``force`` or ``stepper`` or the scene's stepper."""
     n = frames or scene.frames
     if n < 1:
         raise PicaError(f"frames must be >= 1, got {n}")
     body = scene.build_body()
     motion = scene.build_motion(n)
-    garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
+    if garments is None:
+        garments = scene.build_garments()  # only what the scene declares; none -> no cloth work
+        names = [force or spec.stepper or stepper or scene.stepper for spec in scene.garments]
+    else:
+        names = [force or stepper or scene.stepper for _ in garments]
     G, body_x, faces = body_motion(body, motion, n)
     models = [ClothModel.from_garment(g) for g in garments]
-    names = [force or spec.stepper or stepper or scene.stepper for spec in scene.garments]
     initial = []
     query = None
     for m, name in zip(models, names):
@@ -267,19 +273,20 @@ def scene_inputs_key(scene: Scene, stepper: str, n: int, extra_files=()) -> str:
 
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
               progress: bool = True, checkpoint: str | Path | None = None,
-              checkpoint_every: int = 10, stepper_obj=None) -> SimulationResult:
+              checkpoint_every: int = 10, stepper_obj=None, garments: list | None = None) -> SimulationResult:
     """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state). ``stepper_obj``
     (a configured Stepper) overrides the stepper names of every garment.
 
     With ``checkpoint`` (a file path), the state is saved every ``checkpoint_every`` frames
     and on an interrupt, and a matching checkpoint (same scene file, stepper and frame
-    count) is resumed from; it is removed when the run completes."""
+    count) is resumed from; it is removed when the run completes. ``garments`` replace the
+    scene's own (see :func:`prepare`)."""
     stepper_name = stepper_obj.name if stepper_obj is not None else (stepper or scene.stepper)
     n = frames or scene.frames
     force = None
     if stepper_obj is not None:  # a configured stepper runs every garment
         force = "skinned" if isinstance(stepper_obj, SkinnedStepper) else stepper_name
-    setup = prepare(scene, n, stepper, force)
+    setup = prepare(scene, n, stepper, force, garments)
     key = ""
     if checkpoint:
         if stepper_obj is not None:

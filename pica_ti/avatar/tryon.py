@@ -1,0 +1,121 @@
+"""Virtual try-on (PICA Sec. 4.4): avatar B's clothing layer (mesh, Gaussians with their
+features, colour MLP, material) on avatar A's body, animated through the same path as
+:func:`pica_ti.avatar.animate.animate`.
+
+1. B's clothing (its rest shape, the springs' rest plus learned offsets) is carried from B's
+   body to A's: when both bodies share a mesh (Anny bodies of any phenotype at one
+   resolution do), every clothing vertex moves with the displacement of its nearest point
+   on B's body (same face, same barycentric coordinates on A's), so a garment cut for a
+   larger or smaller body arrives roughly fitted; otherwise it starts where it is;
+2. :func:`pica_ti.cloth.placement.place_on_body` resolves what is left inside A's body; the
+   placed mesh is the rest shape (the documented grading rule);
+3. skinning weights come from A's body (nearest point, barycentric blend), pins are B's;
+4. A's own clothing layer is dropped. Its body Gaussians that A's garment hid while fitting
+   were never seen by a camera: where B's garment leaves them visible, their colours are
+   guesses (the paper's stated limitation). :func:`exposed_body` measures that area.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from pica_ti.avatar.animate import AvatarLayers, avatar_layers
+from pica_ti.avatar.model import Avatar, concat_gaussians
+from pica_ti.cloth.garment import MIN_CLEARANCE
+from pica_ti.cloth.placement import PlacementReport, place_on_body
+from pica_ti.errors import PicaError
+from pica_ti.mesh.query import TriangleMeshQuery
+
+
+def carry_with_body(points: np.ndarray, src_body: np.ndarray, dst_body: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """points (N,3) m near body src_body (V,3) moved by the displacement (dst_body - src_body)
+    of their nearest surface point (same face and barycentric coordinates); faces (F,3) are
+    both bodies' faces."""
+    res = TriangleMeshQuery(src_body, faces).closest(points)
+    tri = faces[res["face"]]
+    disp = np.einsum("nk,nkj->nj", res["bary"], (dst_body - src_body)[tri])
+    return points + disp
+
+
+def blend_weights(points: np.ndarray, body_v: np.ndarray, body_f: np.ndarray, body_w: np.ndarray) -> np.ndarray:
+    """Skinning weights (N,J) for points (N,3) from their nearest point on the body (V,3),
+    barycentric blend of its triangle's weights body_w (V,J); rows sum to 1."""
+    res = TriangleMeshQuery(body_v, body_f).closest(points)
+    w = np.einsum("nk,nkj->nj", res["bary"], body_w[body_f[res["face"]]])
+    return w / w.sum(1, keepdims=True)
+
+
+@dataclass
+class TryOn:
+    """A's body layer with B's clothing layer. layers: the AvatarLayers that
+    :func:`pica_ti.avatar.animate.avatar_setup` simulates; placement: what placing B's
+    garment on A's body did; carried: whether the garment was carried from B's body mesh to
+    A's (same body mesh) or started where it was. Renders like an Avatar (duck-typed for
+    :func:`pica_ti.avatar.animate.render_frames`): A colours its body, B its clothing."""
+
+    body_avatar: Avatar
+    cloth_avatar: Avatar
+    layers: AvatarLayers
+    placement: PlacementReport
+    carried: bool
+
+    def gaussians_at(self, body_v, cloth_v, pose, camera_center, frame=None) -> dict:
+        """Gaussians of A's body on body_v (V,3) and B's clothing on cloth_v (Nc,3), m, for pose
+        (J,3) rad from camera_center (3,) m; ``frame`` is ignored (a novel motion: the colour
+        MLPs get their mean frame embedding)."""
+        return concat_gaussians([self.body_avatar.layer_gaussians("body", body_v, pose, camera_center, None),
+                                 self.cloth_avatar.layer_gaussians("clothing", cloth_v, pose, camera_center, None)])
+
+    render_gaussians = staticmethod(Avatar.render_gaussians)
+
+    @property
+    def body(self):
+        return self.body_avatar.body
+
+
+def check_same_rig(a: Avatar, b: Avatar, where_a: str, where_b: str) -> None:
+    """PicaError unless the two avatars' bodies have the same bones in the same order."""
+    if list(a.body.bone_names) != list(b.body.bone_names):
+        raise PicaError(f"{where_b}: its body rig ({b.body.num_bones} bones) is not {where_a}'s "
+                        f"({a.body.num_bones} bones); try-on needs one rig for both")
+
+
+@torch.no_grad()
+def try_on(av_a: Avatar, av_b: Avatar, material=None, where_a: str = "avatar A", where_b: str = "avatar B") -> TryOn:
+    """B's clothing layer on A's body (module docstring). material: the one that holds the
+    garment's shape while placing it (pica_ti.cloth.material.Material; default the default)."""
+    check_same_rig(av_a, av_b, where_a, where_b)
+    La, Lb = avatar_layers(av_a, "rest"), avatar_layers(av_b, "rest")
+    cloth = Lb.cloth_rest
+    carried = La.body_rest.shape == Lb.body_rest.shape and np.array_equal(La.body_faces, Lb.body_faces)
+    if carried:
+        cloth = carry_with_body(cloth, Lb.body_rest, La.body_rest, La.body_faces)
+    heads = av_a.body.bone_heads.double().numpy()
+    placed, rep = place_on_body(cloth, Lb.cloth_faces, La.body_rest, La.body_faces, heads,
+                                av_a.body.parents.numpy(), MIN_CLEARANCE, material,
+                                where=f"{where_b}'s clothing on {where_a}'s body")
+    w = blend_weights(placed, La.body_rest, La.body_faces, La.body_weights)
+    layers = AvatarLayers(La.body_rest, La.body_faces, La.body_weights, placed, placed.copy(), Lb.cloth_faces, w,
+                          Lb.pinned.copy())
+    return TryOn(av_a, av_b, layers, rep, carried)
+
+
+@torch.no_grad()
+def exposed_body(own: Avatar, tryon: TryOn, body_x: np.ndarray, own_cloth_x: np.ndarray, cloth_x: np.ndarray,
+                 pose: np.ndarray, cam, threshold: float = 0.5) -> dict:
+    """Where the try-on shows A's body that A's own garment covered, in one frame and camera:
+    body_x (V,3), A's own clothing own_cloth_x (Na,3) and B's clothing cloth_x (Nb,3), m,
+    pose (J,3) rad. A pixel is foreground where alpha > threshold and clothing where its
+    label > threshold. Returns {'exposed_pixels', 'foreground_pixels', 'exposed_fraction'
+    (of the try-on's foreground), 'mask' (H,W) bool}."""
+    a = own.render_gaussians(own.gaussians_at(body_x, own_cloth_x, pose, cam.center, None), cam)
+    b = tryon.render_gaussians(tryon.gaussians_at(body_x, cloth_x, pose, cam.center), cam)
+    fg_a, fg_b = a.alpha[0] > threshold, b.alpha[0] > threshold
+    was_cloth = fg_a & (a.label[0] / a.alpha[0].clamp_min(1e-6) > threshold)
+    now_body = fg_b & (b.label[0] / b.alpha[0].clamp_min(1e-6) <= threshold)
+    mask = (was_cloth & now_body).numpy()
+    fg = int(fg_b.sum())
+    return {"exposed_pixels": int(mask.sum()), "foreground_pixels": fg,
+            "exposed_fraction": float(mask.sum() / fg) if fg else 0.0, "mask": mask}

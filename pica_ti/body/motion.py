@@ -46,6 +46,8 @@ __all__ = [
     "Motion",
     "make_motion",
     "motion_params",
+    "STATIC_POSES",
+    "static_pose",
     "rotvec_to_matrix",
     "matrix_to_rotvec",
 ]
@@ -459,6 +461,32 @@ _REQUIRED_BONES: dict[str, tuple[str, ...]] = {
     "squat": ("upperleg01.L", "upperleg01.R", "lowerleg01.L", "lowerleg01.R", "foot.L", "foot.R",
               "upperarm01.L", "upperarm01.R", "spine05"),
 }
+
+
+#: poses a garment may be authored in (``pose:`` of a scene's mesh garment)
+STATIC_POSES: tuple[str, ...] = ("rest", "tpose")
+
+
+def static_pose(name: str, bone_names, bone_heads) -> np.ndarray:
+    """Rotation vectors (J,3) rad of a named static pose for a rig with ``bone_names`` (J,)
+    and rest joint positions ``bone_heads`` (J,3) m: "rest" (all zero) or "tpose" (both
+    upper arms abducted about z until the upper arm, head of upperarm01 to head of
+    lowerarm01, is horizontal). MotionError for another name or a rig without arms."""
+    if name not in STATIC_POSES:
+        raise MotionError(f"pose: unknown pose {name!r} (expected one of {', '.join(STATIC_POSES)})")
+    names = list(bone_names)
+    heads = np.asarray(bone_heads, np.float64)
+    rot = np.zeros((len(names), 3))
+    if name == "tpose":
+        for side, sign in (("L", 1.0), ("R", -1.0)):
+            try:
+                i, j = names.index(f"upperarm01.{side}"), names.index(f"lowerarm01.{side}")
+            except ValueError:
+                raise MotionError(f"pose: tpose needs the bones upperarm01.{side} and lowerarm01.{side}") from None
+            d = heads[j] - heads[i]
+            # abduction is +z for .L and -z for .R (module docstring); the angle below horizontal
+            rot[i, 2] = sign * math.atan2(-d[1], abs(d[0]))
+    return rot
 
 
 def motion_params(name: str) -> dict[str, tuple]:

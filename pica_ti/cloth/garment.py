@@ -338,13 +338,41 @@ def make_template(template: str, body: BodyModel, params: dict | None = None, ma
                           pins, where)
 
 
+def unpose_garment(v: np.ndarray, body: BodyModel, pose: str, where: str) -> np.ndarray:
+    """Vertices (N,3) m of a garment authored on ``body`` in the static pose ``pose``
+    (pica_ti.body.motion.STATIC_POSES) carried back to the body's rest pose: skinning weights
+    from the nearest point on the posed body, then the inverse of the blended transform."""
+    import torch
+
+    from pica_ti.body.motion import MotionError, static_pose
+    from pica_ti.body.rig import linear_blend_skinning
+
+    if pose == "rest":
+        return v
+    try:
+        rot = static_pose(pose, body.bone_names, body.bone_heads.numpy())
+    except MotionError as e:
+        raise SceneError(f"{where}: {e}") from None
+    with torch.no_grad():
+        G = body.transforms(torch.from_numpy(rot)[None].double())[0]
+        posed = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G[None])[0].numpy()
+    q = TriangleMeshQuery(posed, body.faces.numpy())
+    res = q.closest(v)
+    w = np.einsum("nk,nkj->nj", res["bary"], body.weights.numpy().astype(np.float64)[body.faces.numpy()[res["face"]]])
+    w /= w.sum(1, keepdims=True)
+    A = np.einsum("nj,jab->nab", w, G.numpy())
+    vh = np.concatenate([v, np.ones((len(v), 1))], 1)
+    return np.einsum("nab,nb->na", np.linalg.inv(A), vh)[:, :3]
+
+
 def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Material | None = None,
                       name: str | None = None, edge_length: float | None = None, where: str | None = None,
-                      units="m", up: str = "y") -> Garment:
+                      units="m", up: str = "y", pose: str = "rest") -> Garment:
     """A garment from a mesh file (OBJ, PLY, STL, OFF, glTF/GLB) in the body's rest pose,
     read and repaired by :func:`pica_ti.mesh.repair.read_mesh` (``units`` "m", "cm", "mm",
     "in" or metres per unit; ``up`` the file's up axis), optionally remeshed to
-    ``edge_length``, then placed outside the body (:func:`finish_garment`). ``pins``: vertex
+    ``edge_length``, carried to the rest pose from the static ``pose`` it was authored in
+    (:func:`unpose_garment`), then placed outside the body (:func:`finish_garment`). ``pins``: vertex
     indices of the file, "top" (:func:`top_loop`) or "none". The repair report is kept in
     ``Garment.repair``."""
     from pica_ti.mesh.repair import read_mesh
@@ -353,6 +381,7 @@ def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Materia
     where = where or str(path)
     # a scene's garment is named by its key path; the mesh file is named too
     v, f, report = read_mesh(path, units=units, up=up, where=where if str(path) in where else f"{where}: {path}")
+    v = unpose_garment(v, body, pose, where)
     g = finish_garment(name or path.stem, "mesh", v, f, body, material or Material(), edge_length, pins, where,
                        vertex_map=report.vertex_map)
     g.repair = report

@@ -134,6 +134,7 @@ class GarmentSpec:
     stepper: str | None = None
     units: object = "m"
     up: str = "y"
+    pose: str = "rest"
 
 
 @dataclass
@@ -176,7 +177,7 @@ class Scene:
         for g in self.garments:
             if g.mesh is not None:
                 out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where,
-                                             units=g.units, up=g.up))
+                                             units=g.units, up=g.up, pose=g.pose))
             else:
                 out.append(make_template(g.template, body, g.params, g.material, g.name,
                                          phenotype=self.body["phenotype"], where=g.where, pins=g.pins or "top"))
@@ -307,7 +308,7 @@ def load_scene(path: str | Path) -> Scene:
     for i, gd in enumerate(graw):
         w = f"garments[{i}]"
         g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material",
-                                  "stepper", "units", "up"))
+                                  "stepper", "units", "up", "pose"))
         if g.has("template") == g.has("mesh"):
             raise SceneError(f"{file}: {w}: give exactly one of 'template' or 'mesh'")
         template = g.string("template", None, TEMPLATES) if g.has("template") else None
@@ -318,9 +319,9 @@ def load_scene(path: str | Path) -> Scene:
         mat = Material.from_dict(g.mapping("material"), f"{file}: {w}.material")
         mesh = pins = edge = None
         params = {}
-        units, up = "m", "y"
+        units, up, pose = "m", "y", "rest"
         if template:
-            for k in ("units", "up"):
+            for k in ("units", "up", "pose"):
                 if g.has(k):
                     raise g.err(k, "applies to 'mesh' garments only")
             if g.has("edge_length"):
@@ -347,6 +348,9 @@ def load_scene(path: str | Path) -> Scene:
                 raise g.err("units", f"expected one of {', '.join(UNITS)} or a positive number of metres per unit, "
                                      f"got {units!r}")
             up = g.string("up", "y", tuple(k for k in UP_ROTATIONS))
+            from pica_ti.body.motion import STATIC_POSES
+
+            pose = g.string("pose", "rest", STATIC_POSES)
             pins = g.raw("pins", "top")
             if pins == []:
                 pins = "none"
@@ -358,7 +362,7 @@ def load_scene(path: str | Path) -> Scene:
                 raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
                                            "given by index (use pins: top)")
         gstep = g.string("stepper", None, tuple(sorted(STEPPERS))) if g.has("stepper") else None
-        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep, units, up))
+        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep, units, up, pose))
 
     m = _Reader(top.raw("motion", {"name": "rest"}), file, "motion", ("name", "file", "params", "speed"))
     if m.has("name") == m.has("file"):

@@ -168,3 +168,32 @@ def test_tryon_bad_input_names_what_is_wrong(tiny_run, tmp_path, capsys):
     assert t.main(["--garment", str(tiny_run), "--out", str(tmp_path / "o")]) == 2
     assert "exactly one of RUN_A" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+@torch.no_grad()
+def test_tryon_with_a_mesh_garment_renders_it_in_its_colour(tiny_run, tmp_path):
+    """A bare mesh (the placement case in centimetres, z up) in one colour on avatar A: the
+    tool runs, and A's render shows that colour where the labels say clothing."""
+    from pica_ti.avatar.run_dir import load_run
+    from pica_ti.avatar.tryon import try_on_mesh
+    from pica_ti.body.motion import make_motion
+    from pica_ti.sim.scene import SCENE_DIR
+
+    mesh = SCENE_DIR / "placement" / "meshes" / "skirt_cm_zup.obj"
+    out = tmp_path / "m"
+    assert tool("tryon").main([str(tiny_run), "--garment", str(mesh), "--units", "cm", "--up", "z", "--colour",
+                               "0.1,0.8,0.2", "--motion", "walk", "--frames", "2", "--out", str(out), "--quiet"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["tryon"]["garment_kind"] == "mesh" and m["penetration_fraction_max"] < 0.01
+    A = load_run(tiny_run)
+    _, cams = A.cameras(["cam00"])
+    t = try_on_mesh(A.avatar, mesh, (0.1, 0.8, 0.2), cams, units="cm", up="z")
+    mo = make_motion("rest", frames=2, fps=30, bone_names=list(A.avatar.body.bone_names))
+    bx, _ = own_meshes(A.avatar, mo)
+    from pica_ti.body.rig import linear_blend_skinning
+
+    G = A.avatar.body.transforms(torch.from_numpy(mo.rotvec[:1]).float())
+    cx = linear_blend_skinning(torch.from_numpy(t.layers.cloth_rest).float(),
+                               torch.from_numpy(t.layers.cloth_weights).float(), G)[0].numpy()
+    _, mean = clothing_histogram(t.render_gaussians(t.gaussians_at(bx, cx, mo.rotvec[0], cams[0].center), cams[0]))
+    assert np.abs(mean - [0.1, 0.8, 0.2]).max() < 0.08, mean

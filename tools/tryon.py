@@ -2,9 +2,9 @@
 """Virtual try-on: put avatar B's clothing layer on avatar A's body, then animate and render it
 through the same path as tools/animate.py.
 
-    python tools/tryon.py RUN_A --garment RUN_B --motion NAME|FILE.npz --out DIR
+    python tools/tryon.py RUN_A --garment RUN_B|MESH --motion NAME|FILE.npz --out DIR
                           [--stepper classical|neural|skinned] [--frames N] [--views ...] [--size WxH]
-                          [--material FILE]
+                          [--material FILE] [--colour R,G,B --units cm --up z --pose tpose --pins none]
 
 RUN_A and RUN_B are --out folders of tools/fit.py. A's own clothing layer is removed; B's
 (mesh, Gaussians with their features, colour MLP, and RUN_B/material.json unless --material
@@ -12,6 +12,8 @@ names another) is carried to A's body and placed outside it (pica_ti.cloth.place
 Writes what tools/animate.py writes, plus in metrics.json 'tryon': the placement report and
 'exposed_body', the share of the rendered person where A's body shows that A's own garment
 covered while fitting (those body Gaussians were never seen; their colours are guesses).
+A mesh garment (OBJ, PLY, STL, OFF, glTF/GLB in the rest pose of A's body, or --pose tpose)
+is rendered in one --colour, with the default material unless --material names one.
 
 With no fitted avatars, the scene form places a scene's or a file's garment on another
 scene's body and simulates it (no rendering):
@@ -45,10 +47,14 @@ def _avatar_tryon(args, names_arg):
     import numpy as np
     import torch
 
+    from pica_ti.mesh.repair import MESH_SUFFIXES
+
     run_a = load_run(args.run)
-    if not Path(args.garment).is_dir():
-        raise PicaError(f"--garment: {args.garment!r} is not a fit's run folder (a mesh garment goes with --scene)")
-    run_b = load_run(args.garment)
+    mesh = Path(args.garment).suffix.lower() in MESH_SUFFIXES
+    if not mesh and not Path(args.garment).is_dir():
+        raise PicaError(f"--garment: {args.garment!r} is neither a fit's run folder nor a mesh file "
+                        f"({', '.join(MESH_SUFFIXES)})")
+    run_b = None if mesh else load_run(args.garment)
     names_all, _ = run_a.cameras()
     names = names_all[:1] if names_arg is None else names_all if names_arg == "all" else \
         [v.strip() for v in names_arg.split(",") if v.strip()]
@@ -61,8 +67,18 @@ def _avatar_tryon(args, names_arg):
     motion = load_motion(args.motion, run_a.avatar, args.frames, fps)
     if args.material and not Path(args.material).is_file():
         raise PicaError(f"--material: {args.material!r} does not exist")
-    material, source = load_material(args.material or run_b.material_file)
-    t = try_on(run_a.avatar, run_b.avatar, material, where_a=str(args.run), where_b=str(args.garment))
+    if mesh:
+        from pica_ti.avatar.tryon import try_on_mesh
+
+        from pica_ti.cloth.material import Material
+
+        material, source = load_material(args.material) if args.material else (Material(), "default")
+        colour = [float(c) for c in args.colour.split(",")] if args.colour else [0.5, 0.5, 0.5]
+        t = try_on_mesh(run_a.avatar, args.garment, colour, cams, material, units=args.units, up=args.up,
+                        pose=args.pose, pins=args.pins, where=f"--garment {args.garment}")
+    else:
+        material, source = load_material(args.material or run_b.material_file)
+        t = try_on(run_a.avatar, run_b.avatar, material, where_a=str(args.run), where_b=str(args.garment))
     print(t.placement.summary())
     with staged_out_dir(args.out) as tmp:
         m, sim = animate_sim(run_a.avatar, motion, material, cams, tmp, args.stepper, args.frames, fps, names,
@@ -83,7 +99,7 @@ def _avatar_tryon(args, names_arg):
                 write_png(tmp / "frames" / f"exposed_{name}_{f:04d}.png", np.repeat(e.pop("mask")[..., None], 3, 2)
                           .astype(np.float32))
                 exposed.append({"frame": f, "view": name, **e})
-        m["tryon"] = {"placement": t.placement.to_json(), "carried_with_body": t.carried, "exposed_body": exposed,
+        m["tryon"] = {"placement": t.placement.to_json(), "garment_kind": "mesh" if mesh else "avatar", "carried_with_body": t.carried, "exposed_body": exposed,
                       "exposed_fraction_max": max(e["exposed_fraction"] for e in exposed)}
         atomic_write_json(tmp / "metrics.json", m)
     ex = m["tryon"]["exposed_fraction_max"]
@@ -148,7 +164,12 @@ def main(argv=None) -> int:
     ap.add_argument("--views", default=None, help="A's subject camera names, comma-separated, or 'all' "
                     "(default: the first view)")
     ap.add_argument("--size", help="image size WxH (default: the subject's)")
-    ap.add_argument("--material", help="a material.json instead of RUN_B/material.json")
+    ap.add_argument("--material", help="a material.json instead of RUN_B/material.json (a mesh: the default)")
+    ap.add_argument("--colour", help="a mesh garment's colour r,g,b in [0, 1] (default 0.5,0.5,0.5)")
+    ap.add_argument("--units", default="m", help="a mesh garment's units: m (default), cm, mm, in")
+    ap.add_argument("--up", default="y", help="a mesh garment's up axis: y (default), z, -z, ...")
+    ap.add_argument("--pose", default="rest", choices=("rest", "tpose"), help="the pose a mesh garment was authored in")
+    ap.add_argument("--pins", default="top", choices=("top", "none"), help="a mesh garment's pins (default top)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)

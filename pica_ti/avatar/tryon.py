@@ -13,6 +13,9 @@ features, colour MLP, material) on avatar A's body, animated through the same pa
 4. A's own clothing layer is dropped. Its body Gaussians that A's garment hid while fitting
    were never seen by a camera: where B's garment leaves them visible, their colours are
    guesses (the paper's stated limitation). :func:`exposed_body` measures that area.
+
+A garment mesh without an avatar (:func:`try_on_mesh`) goes on the same way, rendered as
+mesh-aligned Gaussians of one colour (:class:`MeshClothing`).
 """
 from __future__ import annotations
 
@@ -75,6 +78,39 @@ class TryOn:
         return self.body_avatar.body
 
 
+class MeshClothing:
+    """A clothing layer from a bare mesh: mesh-aligned flat Gaussians (Eq. 4-6; ``k`` (F,) per
+    face, the starting sizes a fit would start from) of one ``colour`` (3,) in [0, 1],
+    opaque, labelled clothing. Stands in for an avatar's clothing layer in :class:`TryOn`."""
+
+    OPACITY_LOGIT = 6.0  # sigmoid 0.998: an opaque garment
+
+    def __init__(self, faces: np.ndarray, k: np.ndarray, colour):
+        from pica_ti.splat.gaussians import MeshGaussians
+
+        c = np.asarray(colour, np.float64).reshape(-1)
+        if c.shape != (3,) or not np.all((c >= 0) & (c <= 1)):
+            raise PicaError(f"--colour: expected three numbers in [0, 1] (r,g,b), got {colour!r}")
+        self.faces = torch.as_tensor(np.asarray(faces), dtype=torch.int64)
+        self.layout = MeshGaussians.build(np.asarray(k, np.int64))
+        p = self.layout.init_params(torch.float32)
+        self.s2, self.s3 = p["s2"], p["s3"]
+        self.colour = torch.as_tensor(c, dtype=torch.float32)
+
+    def layer_gaussians(self, layer: str, verts, pose, camera_center, frame=None) -> dict:
+        """The clothing Gaussians on posed vertices verts (Nc,3) m (keys as Avatar.gaussians)."""
+        from pica_ti.splat.gaussians import mesh_gaussians
+
+        if layer != "clothing":
+            raise PicaError(f"a mesh garment has only a clothing layer, not {layer!r}")
+        means, scales, R = mesh_gaussians(torch.as_tensor(verts, dtype=torch.float32), self.faces, self.layout,
+                                          self.s2, self.s3)
+        n = len(means)
+        return {"means": means, "scales": scales, "rotmats": R,
+                "opacity_logits": torch.full((n,), self.OPACITY_LOGIT), "colours": self.colour.expand(n, 3).clone(),
+                "labels": torch.ones(n)}
+
+
 def check_same_rig(a: Avatar, b: Avatar, where_a: str, where_b: str) -> None:
     """PicaError unless the two avatars' bodies have the same bones in the same order."""
     if list(a.body.bone_names) != list(b.body.bone_names):
@@ -119,3 +155,33 @@ def exposed_body(own: Avatar, tryon: TryOn, body_x: np.ndarray, own_cloth_x: np.
     fg = int(fg_b.sum())
     return {"exposed_pixels": int(mask.sum()), "foreground_pixels": fg,
             "exposed_fraction": float(mask.sum() / fg) if fg else 0.0, "mask": mask}
+
+
+@torch.no_grad()
+def try_on_mesh(av_a: Avatar, path, colour, cams, material=None, units="m", up: str = "y", pose: str = "rest",
+                pins="top", where: str | None = None) -> TryOn:
+    """A garment mesh file (in the rest pose of A's body, or ``pose``; ``units`` and ``up`` as
+    pica_ti.mesh.repair.read_mesh) on A's body, rendered in one ``colour`` with as many
+    Gaussians per face as the cameras ``cams`` ask for (the fit's rule); pins "top", "none"
+    or file vertex indices."""
+    from pica_ti.cloth.garment import PIN_MODES, top_loop, unpose_garment
+    from pica_ti.mesh.repair import read_mesh
+    from pica_ti.splat.gaussians import gaussians_per_face
+
+    where = where or str(path)
+    La = avatar_layers(av_a, "rest")
+    v, f, rep = read_mesh(path, units=units, up=up, where=where)
+    v = unpose_garment(v, av_a.body, pose, where)
+    placed, prep = place_on_body(v, f, La.body_rest, La.body_faces, av_a.body.bone_heads.double().numpy(),
+                                 av_a.body.parents.numpy(), MIN_CLEARANCE, material, where=where)
+    if isinstance(pins, str):
+        if pins not in PIN_MODES:
+            raise PicaError(f"{where}: pins: expected 'top', 'none' or vertex indices, got {pins!r}")
+        pinned = top_loop(placed, f, av_a.body, where) if pins == "top" else np.zeros(0, np.int64)
+    else:
+        pinned = rep.vertex_map[np.asarray(pins, np.int64)]
+    w = blend_weights(placed, La.body_rest, La.body_faces, La.body_weights)
+    k = gaussians_per_face(placed, f, cams, av_a.cfg.px_per_gaussian, av_a.cfg.k_max)
+    layers = AvatarLayers(La.body_rest, La.body_faces, La.body_weights, placed, placed.copy(), f, w,
+                          np.unique(pinned))
+    return TryOn(av_a, MeshClothing(f, k, colour), layers, prep, False)

@@ -145,3 +145,48 @@ def test_a_pin_free_shirt_stays_on_through_2s_of_walking(tmp_path):
 
     falling = rollout(ImplicitEulerStepper(), setup)
     assert com_offset(falling.x["tshirt"])[-1] > 0.3
+
+
+def test_an_elastic_waistband_holds_a_pin_free_skirt_up_through_a_jump(tmp_path):
+    """waistband: {elastic: 0.85}: the skirt's top loop rests at 85% of its placed length. In a
+    second of jumping, the pin-free skirt without it slides down further (measured: 4.1 cm
+    against 1.8 cm at the default edge length) and stretches more."""
+    from pica_ti.sim.rollout import prepare, rollout
+    from pica_ti.sim.scene import load_scene
+
+    drops, stretch = {}, {}
+    for name, extra in (("free", ""), ("band", ", waistband: {elastic: 0.85}")):
+        (tmp_path / f"{name}.yaml").write_text(
+            f"name: {name}\nbody: {{model: anny, topology: notoes_collapse10pc}}\n"
+            f"garments:\n  - {{name: skirt, template: skirt, pins: none, params: {{edge_length: 0.04}}{extra}}}\n"
+            "motion: {name: jump}\nsimulation: {fps: 30, frames: 30, stepper: classical}\n")
+        setup = prepare(load_scene(tmp_path / f"{name}.yaml"))
+        m = setup.models[0]
+        if name == "band":
+            loop = top_loop(m.rest, m.faces, None, "t")
+            e = m.edge_index(loop, np.roll(loop, -1))
+            L = np.linalg.norm(m.rest[m.edges[e, 0]] - m.rest[m.edges[e, 1]], axis=1)
+            assert np.allclose(m.rest_lengths[e], 0.85 * L)
+            others = np.setdiff1d(np.arange(len(m.edges)), e)
+            L = np.linalg.norm(m.rest[m.edges[others, 0]] - m.rest[m.edges[others, 1]], axis=1)
+            assert np.allclose(m.rest_lengths[others], L)
+        r = rollout(None, setup)
+        x = r.x["skirt"]
+        sk = np.stack([m.skinned(setup.transforms[t]) for t in range(len(x))])
+        mass = m.masses()
+        drops[name] = -(np.einsum("tnk,n->tk", x - sk, mass) / mass.sum())[-1, 1]
+        stretch[name] = max(p["stretch_max"] for p in r.per_frame["skirt"])
+    assert drops["band"] < 0.6 * drops["free"], drops
+    assert stretch["band"] < 1.5, stretch
+
+
+def test_waistband_in_a_scene_needs_pins_none(tmp_path):
+    from pica_ti.errors import SceneError
+    from pica_ti.sim.scene import load_scene
+
+    (tmp_path / "s.yaml").write_text("name: s\ngarments:\n  - {template: skirt, waistband: {elastic: 0.9}}\n")
+    with pytest.raises(SceneError, match=r"garments\[0\].waistband: an elastic waistband .* pins: none"):
+        load_scene(tmp_path / "s.yaml")
+    (tmp_path / "s.yaml").write_text("name: s\ngarments:\n  - {template: skirt, pins: none, waistband: {elastic: 1.2}}\n")
+    with pytest.raises(SceneError, match=r"waistband.elastic: expected a number <= 0.99"):
+        load_scene(tmp_path / "s.yaml")

@@ -45,6 +45,8 @@ class Garment:
     placement: object = None
     #: what reading its mesh file repaired (pica_ti.mesh.repair.RepairReport), or None
     repair: object = None
+    #: an elastic waistband: (its loop's vertex indices (L,), rest-length factor < 1), or None
+    band: tuple | None = None
 
     @property
     def num_vertices(self) -> int:
@@ -284,12 +286,14 @@ PIN_MODES = ("top", "none")
 
 def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body: BodyModel,
                    material: Material, edge_length: float | None, pins, where: str,
-                   vertex_map: np.ndarray | None = None) -> Garment:
+                   vertex_map: np.ndarray | None = None, elastic: float | None = None) -> Garment:
     """Remesh (when ``edge_length``), place it outside the body
     (:func:`pica_ti.cloth.placement.place_on_body`; the placed mesh is its rest shape),
     pick pins, transfer weights. pins: "top" (:func:`top_loop`), "none" (held by contact
     and friction alone) or vertex indices into the given mesh (through ``vertex_map``,
-    input index -> mesh index, when the mesh was repaired)."""
+    input index -> mesh index, when the mesh was repaired). ``elastic``: the top loop
+    becomes an elastic waistband whose rest length is this fraction (< 1) of its placed
+    length (see ClothModel.from_garment)."""
     from pica_ti.cloth.placement import place_on_body
 
     mesh_ops.validate_mesh(v, f, where=where)
@@ -315,15 +319,21 @@ def finish_garment(name: str, template: str, v: np.ndarray, f: np.ndarray, body:
         if len(gone):
             raise SceneError(f"{where}.pins[{gone[0]}] = {given[gone[0]]}: that vertex was dropped by the mesh repair "
                              f"(unreferenced)")
+    band = None
+    if elastic is not None:
+        if not (isinstance(elastic, (int, float)) and 0.5 <= elastic < 1.0):
+            raise SceneError(f"{where}.waistband.elastic: expected a rest-length factor in [0.5, 1), got {elastic!r}")
+        band = (top_loop(v, f, body, where), float(elastic))
     w = transfer_weights(v, body)
-    return Garment(name, template, v, f, np.unique(pinned), w, material, edge_length or 0.0, report)
+    return Garment(name, template, v, f, np.unique(pinned), w, material, edge_length or 0.0, report, band=band)
 
 
 def make_template(template: str, body: BodyModel, params: dict | None = None, material: Material | None = None,
                   name: str | None = None, phenotype: dict | None = None, where: str | None = None,
-                  pins: str = "top") -> Garment:
+                  pins: str = "top", elastic: float | None = None) -> Garment:
     """Build garment ``template`` (one of TEMPLATES) around ``body``, pinned at its top loop
-    (``pins="top"``) or held by contact alone (``pins="none"``).
+    (``pins="top"``) or held by contact alone (``pins="none"``), optionally with an elastic
+    waistband (``elastic``: see :func:`finish_garment`).
 
     ``phenotype`` is the Anny phenotype of the body, used to cut t-shirts and pants from the
     fine Anny mesh of the same person. Parameters: see TEMPLATE_DEFAULTS.
@@ -335,7 +345,7 @@ def make_template(template: str, body: BodyModel, params: dict | None = None, ma
     else:
         v, f = _cut_garment(body, p, template, where, phenotype or {})
     return finish_garment(name or template, template, v, f, body, material or Material(), p["edge_length"],
-                          pins, where)
+                          pins, where, elastic=elastic)
 
 
 def unpose_garment(v: np.ndarray, body: BodyModel, pose: str, where: str) -> np.ndarray:
@@ -367,7 +377,7 @@ def unpose_garment(v: np.ndarray, body: BodyModel, pose: str, where: str) -> np.
 
 def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Material | None = None,
                       name: str | None = None, edge_length: float | None = None, where: str | None = None,
-                      units="m", up: str = "y", pose: str = "rest") -> Garment:
+                      units="m", up: str = "y", pose: str = "rest", elastic: float | None = None) -> Garment:
     """A garment from a mesh file (OBJ, PLY, STL, OFF, glTF/GLB) in the body's rest pose,
     read and repaired by :func:`pica_ti.mesh.repair.read_mesh` (``units`` "m", "cm", "mm",
     "in" or metres per unit; ``up`` the file's up axis), optionally remeshed to
@@ -383,6 +393,6 @@ def load_garment_mesh(path: str | Path, body: BodyModel, pins, material: Materia
     v, f, report = read_mesh(path, units=units, up=up, where=where if str(path) in where else f"{where}: {path}")
     v = unpose_garment(v, body, pose, where)
     g = finish_garment(name or path.stem, "mesh", v, f, body, material or Material(), edge_length, pins, where,
-                       vertex_map=report.vertex_map)
+                       vertex_map=report.vertex_map, elastic=elastic)
     g.repair = report
     return g

@@ -90,8 +90,30 @@ class ClothModel:
 
     @staticmethod
     def from_garment(g: Garment) -> "ClothModel":
-        """Build the model from a garment's rest mesh, pins, weights and material."""
-        return ClothModel.from_mesh(g.name, g.rest_vertices, g.faces, g.pinned, g.skin_weights, g.material)
+        """Build the model from a garment's rest mesh, pins, weights and material; an elastic
+        waistband (``g.band``: loop vertex indices (L,) and a factor < 1) gets its edges' rest
+        lengths shortened by that factor, so it grips the body it was placed around."""
+        m = ClothModel.from_mesh(g.name, g.rest_vertices, g.faces, g.pinned, g.skin_weights, g.material)
+        band = getattr(g, "band", None)
+        if band is not None:
+            loop, factor = band
+            m.rest_lengths = m.rest_lengths.copy()
+            m.rest_lengths[m.edge_index(loop, np.roll(loop, -1))] *= factor
+        return m
+
+    def edge_index(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Indices into ``edges`` (E,2) of the mesh edges (a_i, b_i) (either order); PicaError
+        when one is not an edge."""
+        n = self.num_vertices
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        keys = self.edges[:, 0] * n + self.edges[:, 1]
+        want = lo * n + hi
+        i = np.searchsorted(keys, want)
+        ok = (i < len(keys)) & (keys[np.minimum(i, len(keys) - 1)] == want)
+        if not ok.all():
+            j = int(np.flatnonzero(~ok)[0])
+            raise PicaError(f"{self.name}: ({a[j]}, {b[j]}) is not an edge of the mesh")
+        return i
 
     @staticmethod
     def from_mesh(name: str, rest: np.ndarray, faces: np.ndarray, pinned_idx=(), skin_weights=None,

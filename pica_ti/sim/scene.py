@@ -135,6 +135,7 @@ class GarmentSpec:
     units: object = "m"
     up: str = "y"
     pose: str = "rest"
+    elastic: float | None = None
 
 
 @dataclass
@@ -177,10 +178,11 @@ class Scene:
         for g in self.garments:
             if g.mesh is not None:
                 out.append(load_garment_mesh(g.mesh, body, g.pins, g.material, g.name, g.edge_length, g.where,
-                                             units=g.units, up=g.up, pose=g.pose))
+                                             units=g.units, up=g.up, pose=g.pose, elastic=g.elastic))
             else:
                 out.append(make_template(g.template, body, g.params, g.material, g.name,
-                                         phenotype=self.body["phenotype"], where=g.where, pins=g.pins or "top"))
+                                         phenotype=self.body["phenotype"], where=g.where, pins=g.pins or "top",
+                                         elastic=g.elastic))
         return out
 
     def build_motion(self, frames: int | None = None):
@@ -308,7 +310,7 @@ def load_scene(path: str | Path) -> Scene:
     for i, gd in enumerate(graw):
         w = f"garments[{i}]"
         g = _Reader(gd, file, w, ("name", "template", "params", "mesh", "pins", "edge_length", "material",
-                                  "stepper", "units", "up", "pose"))
+                                  "stepper", "units", "up", "pose", "waistband"))
         if g.has("template") == g.has("mesh"):
             raise SceneError(f"{file}: {w}: give exactly one of 'template' or 'mesh'")
         template = g.string("template", None, TEMPLATES) if g.has("template") else None
@@ -361,8 +363,15 @@ def load_scene(path: str | Path) -> Scene:
             if edge and isinstance(pins, list):
                 raise g.err("edge_length", "remeshing renumbers vertices, so it cannot be combined with pins "
                                            "given by index (use pins: top)")
+        elastic = None
+        if g.has("waistband"):
+            wb = _Reader(g.raw("waistband"), file, f"{w}.waistband", ("elastic",))
+            elastic = wb.number("elastic", minimum=0.5, maximum=0.99)
+            if pins != "none":
+                raise g.err("waistband", "an elastic waistband holds the garment up by itself: use it with "
+                                         "pins: none (pins would hold the band where it was placed)")
         gstep = g.string("stepper", None, tuple(sorted(STEPPERS))) if g.has("stepper") else None
-        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep, units, up, pose))
+        garments.append(GarmentSpec(gname, template, params, mesh, pins, edge, mat, f"{file}: {w}", gstep, units, up, pose, elastic))
 
     m = _Reader(top.raw("motion", {"name": "rest"}), file, "motion", ("name", "file", "params", "speed"))
     if m.has("name") == m.has("file"):

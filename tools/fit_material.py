@@ -2,7 +2,7 @@
 """Fit the clothing's physical parameters to the reconstructed clothing motion (PICA Eq. 18).
 
     python tools/fit_material.py RUN_DIR [--density RHO] [--iters N] [--frames N] [--first-frame K]
-                                 [--trajectory fit|truth] [--out FILE]
+                                 [--trajectory fit|truth] [--prior-std S] [--out FILE]
 
 RUN_DIR is the --out folder of tools/fit.py. The reconstructed clothing p^r_t is the fitted
 avatar's clothing at every training frame (Eq. 7); one implicit-Euler step of the classical
@@ -13,9 +13,16 @@ material's): scaling density and stiffness together leaves the motion unchanged 
 contact, so the motion cannot determine the density. --trajectory truth fits the synthetic
 subject's true garment motion instead (a check of the fit itself).
 
+The fit is a MAP estimate: each log(stiffness/density) has a Gaussian prior centred on the
+default material with std --prior-std (default log 3 = 1.0986: a factor of 3 either way), so a
+ratio the motion does not determine stays near the default instead of wandering off;
+--prior-std inf is the unregularised least-squares fit. The ratios are also clamped to the
+span of the documented material ranges (pica_ti.cloth.material_fit.RATIO_BOX).
+
 Writes RUN_DIR/material.json (or --out): the material tools/animate.py and tools/evaluate.py
-use, with the fit's report (curvature per ratio, relative standard error, which ratios the
-motion does not determine). See docs/avatar.md.
+use, with the fit's report (curvature per ratio against the prior's, relative and posterior
+standard errors, which ratios the motion does not determine and which are held at the prior)
+and the prior used. See docs/avatar.md.
 """
 from __future__ import annotations
 
@@ -36,6 +43,9 @@ def main(argv=None) -> int:
     ap.add_argument("--first-frame", type=int, default=0, help="the first training frame used (default 0)")
     ap.add_argument("--trajectory", default="fit", choices=("fit", "truth"),
                     help="the reconstructed clothing (default) or the subject's true garment motion")
+    ap.add_argument("--prior-std", type=float, default=None,
+                    help="std of the prior on each log(stiffness/density), centred on the default material "
+                         "(default log 3 = 1.0986; inf: no prior, the unregularised fit)")
     ap.add_argument("--out", help="where to write the material (default RUN_DIR/material.json)")
     ap.add_argument("--subject", help="the subject folder, if it moved since the fit")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
@@ -46,6 +56,7 @@ def main(argv=None) -> int:
 
     from pica_ti.avatar.material import fit_run_material
     from pica_ti.avatar.run_dir import load_run
+    from pica_ti.cloth.material_fit import PRIOR_STD
     from pica_ti.errors import PicaError
     from pica_ti.io import atomic_write_json, check_out_dir
 
@@ -55,13 +66,18 @@ def main(argv=None) -> int:
             raise PicaError(f"--density: expected a positive areal density in kg/m^2, got {args.density}")
         if args.iters < 0 or (args.frames is not None and args.frames < 3):
             raise PicaError(f"--iters must be >= 0 and --frames >= 3, got {args.iters} and {args.frames}")
+        prior = PRIOR_STD if args.prior_std is None else args.prior_std
+        if not prior > 0:  # NaN too
+            raise PicaError(f"--prior-std: expected a positive std of log(stiffness/density) (inf: no prior), "
+                            f"got {args.prior_std}")
         run = load_run(args.run, args.subject)
         out = Path(args.out) if args.out else run.material_file
         check_out_dir(out.parent, "--out")
         if out.exists() and out.is_dir():
             raise PicaError(f"--out: {str(out)!r} is a folder, expected a .json file")
         report = fit_run_material(run, density=args.density, iters=args.iters, frames=args.frames,
-                                  source=args.trajectory, progress=not args.quiet, first=args.first_frame)
+                                  source=args.trajectory, progress=not args.quiet, first=args.first_frame,
+                                  prior_std=None if math.isinf(prior) else prior)
         atomic_write_json(out, report)
     except KeyboardInterrupt:
         print("interrupted: no material was written", file=sys.stderr)
@@ -74,9 +90,17 @@ def main(argv=None) -> int:
           f"{m['density']:g} kg/m^2: stretch {m['stretch']:.4g} N/m, shear {m['shear']:.4g} N/m, "
           f"bending {m['bending']:.4g} N*m; one-step error {f['objective']['initial_rms_mm']:.3f} -> "
           f"{f['objective']['final_rms_mm']:.3f} mm RMS in {f['iterations']} iterations")
+    std = f["prior"]["std_log"]["stretch"]
+    print(f"  prior: log-ratio std {std:.4g} around the default material" if std is not None
+          else "  no prior (--prior-std inf): the unregularised fit")
     for k in ("stretch", "shear", "bending"):
-        print(f"  {k}/density: relative standard error {f['relative_std_error'][k]:.3g}"
-              f"{'' if k in f['determined'] else '  (NOT determined by this motion)'}")
+        st = f["status"][k]
+        note = {"determined": "", "not determined": "  (NOT determined by this motion)",
+                "held at the prior": "  (NOT determined by this motion: held at the prior)",
+                "partly determined": "  (NOT determined by this motion: pulled towards the prior)"}[st]
+        print(f"  {k}/density: relative standard error {f['relative_std_error'][k]:.3g}, data curvature "
+              f"{f['curvature'][k]:.3g} against the prior's {f['prior_curvature'][k]:.3g} m^2, data weight "
+              f"{f['data_weight'][k]:.2f}{note}")
     print(f"  {f['summary']}; the density is held, not fitted -> {out}")
     return 0
 

@@ -66,14 +66,17 @@ def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, n
 
 def fit_run_material(run, density: float | None = None, iters: int = 8, frames: int | None = None,
                      source: str = "fit", progress: bool = False, init: Material | None = None,
-                     first: int = 0) -> dict:
+                     first: int = 0, prior_std="default") -> dict:
     """Fit the clothing material of the finished fit ``run`` (a FittedRun) to its reconstructed
     clothing (``source`` "fit") or to the subject's true garment motion ("truth"), with the
     areal ``density`` kg/m^2 held (default: the default material's). Returns the
     material.json contents: {'material', 'fit' (MaterialFit.to_json), 'trajectory',
-    'frames', 'density_held', 'fps'}. The trajectory is frames first..first+frames-1 (default
-    all the fit used)."""
-    from pica_ti.cloth.material_fit import fit_material
+    'frames', 'density_held', 'fps', 'prior'}. The trajectory is frames first..first+frames-1
+    (default all the fit used). The fit is the MAP estimate with a prior on each log
+    stiffness/density ratio centred on ``init`` (default the default Material) with std
+    ``prior_std`` (log units; "default": :data:`pica_ti.cloth.material_fit.PRIOR_STD` = log 3;
+    None or inf: no prior, the unregularised fit)."""
+    from pica_ti.cloth.material_fit import PRIOR_STD, fit_material
 
     if source not in TRAJECTORIES:
         raise PicaError(f"--trajectory: expected one of {', '.join(TRAJECTORIES)}, got {source!r}")
@@ -109,9 +112,15 @@ def fit_run_material(run, density: float | None = None, iters: int = 8, frames: 
     model.body_proxy = body_proxy_faces(model, G, body, faces)
     fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0
     bframes = [BodyFrame(body[t], faces, G[t]) for t in range(n)]
-    fit = fit_material(model, bframes, cloth, 1.0 / fps, density=rho, init=start, iters=iters, progress=progress)
-    return {"material": asdict(fit.material), "fit": fit.to_json(), "trajectory": source, "frames": n,
+    if isinstance(prior_std, str) and prior_std == "default":
+        prior_std = PRIOR_STD
+    fit = fit_material(model, bframes, cloth, 1.0 / fps, density=rho, init=start, iters=iters, progress=progress,
+                       prior_std=prior_std)
+    rep = fit.to_json()
+    return {"material": asdict(fit.material), "fit": rep, "trajectory": source, "frames": n,
             "first_frame": first,
             "density_held": rho, "fps": fps,
+            "prior": {**rep["prior"], "note": "Gaussian prior on log(stiffness/density) per ratio, centred on the "
+                                              "start material; std_log null: no prior (unregularised fit)"},
             "note": "the areal density is held, not fitted: scaling density and stiffness together leaves the "
                     "motion unchanged except through contact"}

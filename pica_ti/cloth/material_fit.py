@@ -22,6 +22,14 @@ contacts it leaves every step's minimiser unchanged. :func:`fit_material` theref
 areal density and fits theta = log(stretch/density), log(shear/density), log(bending/density)
 by Levenberg-Marquardt (damping and friction held at the start material's values), and
 reports how well each ratio is determined (:class:`MaterialFit`).
+
+A motion need not determine all three ratios (a short one, or one whose errors exceed what a
+ratio changes), and least squares then wanders along the directions the data does not see.
+The fit is therefore a MAP estimate: a Gaussian prior on theta around the start material
+(PRIOR_STD = log 3 per ratio by default), the data term weighted by the residual variance at
+the solution (the noise marginalised; derivation in :func:`fit_material`), and theta clamped
+to RATIO_BOX. A ratio the data does not determine stays near the prior; ``prior_std=None``
+and ``box=None`` give the unregularised fit.
 """
 from __future__ import annotations
 
@@ -44,6 +52,7 @@ from pica_ti.cloth.material import Material
 from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
 from pica_ti.errors import PicaError
 from pica_ti.kernels.energy import ClothKernels
+from pica_ti.nn.features import PARAM_RANGES
 
 #: the fitted log-ratios, in order (each is log(parameter / density))
 RATIOS = ("stretch", "shear", "bending")
@@ -51,6 +60,16 @@ RATIOS = ("stretch", "shear", "bending")
 DETERMINED_REL_STD = 0.1
 #: largest change of a log-ratio per Levenberg-Marquardt step (a factor e^2 = 7.4)
 MAX_LOG_STEP = 2.0
+#: default std of the prior on each log-ratio: one std is a factor of 3 either way, so the
+#: prior alone puts a ratio within x9 of the start with 95% probability
+PRIOR_STD = math.log(3.0)
+#: the box the fitted ratios are clamped to ({ratio: (lo, hi)}, m^2/s^2, m^2/s^2, m^4/s^2): the
+#: span of the documented material ranges (pica_ti.nn.features.PARAM_RANGES, docs/neural.md:
+#: density 0.02-1 kg/m^2, stretch 5-1500 N/m, shear 1-300 N/m, bending 1e-7-2e-5 N*m), lowest
+#: stiffness over highest density to highest over lowest, so every material in those ranges is
+#: inside. Around the default material (250, 50, 1e-5) it allows x50-x100 down and x100-x300 up
+RATIO_BOX = {k: (PARAM_RANGES[k][0] / PARAM_RANGES["density"][1], PARAM_RANGES[k][1] / PARAM_RANGES["density"][0])
+             for k in RATIOS}
 #: rejected trial steps (damping x4 each) per iteration before the fit stops: at the solver's
 #: noise floor every trial fails, and each costs a simulation of the whole trajectory
 MAX_REJECTIONS = 4
@@ -296,21 +315,37 @@ class MaterialFit:
     material: the start material with density held and the fitted stretch, shear, bending.
     ratios: {"stretch/density" m^2/s^2, "shear/density" m^2/s^2, "bending/density" m^4/s^2}.
     objective: "initial"/"final" mean squared one-step error per free vertex coordinate (m^2),
-    "initial_rms_mm"/"final_rms_mm" its root (mm), "eq18_initial"/"eq18_final" Eq. 18's sum (m^2).
+    "initial_rms_mm"/"final_rms_mm" its root (mm), "eq18_initial"/"eq18_final" Eq. 18's sum (m^2),
+    "map_initial"/"map_final" the minimised negative log posterior (nats, up to a constant;
+    :func:`map_objective`), "prior_initial"/"prior_final" its prior part 0.5 sum z_k^2 (nats).
     iterations: accepted Levenberg-Marquardt steps; evaluations: trajectory simulations;
     converged / stop_reason: why it stopped ("iters" when the budget ran out). residual_step:
     the largest Newton step max |H^-1 grad| (m) left at the final steps' solutions (near 0
     for converged steps, which the derivatives assume; a warning above RESIDUAL_STEP_WARN).
-    curvature: per ratio, diag of the Gauss-Newton matrix J^T J (m^2 per unit log-ratio
-    squared; half the second derivative of Eq. 18). sensitivity_mm: sqrt(curvature / n) * 1e3,
+    curvature: per ratio, the data's curvature diag(J^T J) (m^2 per unit log-ratio squared;
+    half the second derivative of Eq. 18). sensitivity_mm: sqrt(curvature / n) * 1e3,
     the RMS change of the one-step prediction per unit change of the log-ratio (mm).
-    relative_std_error: sqrt(diag(s^2 (J^T J)^-1)) in log space, i.e. a relative error, with
-    s^2 = RSS / (n - 3) (or ``noise``^2 when given); inf where J^T J is singular.
-    correlation: 3x3 correlation of the log-ratio estimates. determined: the ratios whose
-    relative standard error is below ``threshold``. scaling_curvature: u^T A u / max diag(A)
-    for the 4x4 Gauss-Newton matrix A over (log density, log stretch, log shear, log bending)
-    and u = (1, 1, 1, 1): the objective's curvature along the joint scaling of all four
-    parameters relative to the stiffest single direction (0 without contacts).
+    relative_std_error: the data alone, sqrt(diag(s^2 (J^T J)^-1)) in log space, i.e. a relative
+    error, with s^2 = RSS / (n - 3) (or ``noise``^2 when given); inf where J^T J is singular.
+    correlation: 3x3 correlation of the data-only log-ratio estimates. determined: the ratios
+    whose data-only relative standard error is below ``threshold`` (with or without the prior).
+    scaling_curvature: u^T A u / max diag(A) for the 4x4 Gauss-Newton matrix A over (log
+    density, log stretch, log shear, log bending) and u = (1, 1, 1, 1): the objective's
+    curvature along the joint scaling of all four parameters relative to the stiffest single
+    direction (0 without contacts).
+
+    The prior (see :func:`fit_material`): prior_std the std of each log-ratio (None: no prior on
+    it), prior_mean the ratios it is centred on, weighting how the data term is scaled against
+    it ("noise" when ``noise`` was given, "marginal" otherwise). prior_curvature: s^2 / prior_std^2
+    (m^2, the units of ``curvature``: the data dominates a ratio where its curvature is larger).
+    posterior_std_error: sqrt(diag((J^T J / s^2 + diag(1 / prior_std^2))^-1)) (log units).
+    data_weight: 1 - posterior variance / prior variance per ratio (0: the prior alone, 1: the
+    data alone; 1 without a prior). status per ratio: "determined"; "held at the prior" (not
+    determined, data_weight < 0.5: the posterior is mostly the prior); "partly determined" (not
+    determined, but the data outweighs the prior, so the ratio moves off it); "not determined"
+    (no prior). gradient: d(map objective)/d(log-ratio) at the end (nats). box: the (lo, hi)
+    bounds of each ratio the fit was clamped to (None: unclamped); at_bound the ratios that
+    end on one.
     """
 
     material: Material
@@ -332,23 +367,48 @@ class MaterialFit:
     residual_step: float
     noise: float | None = None
     history: list = field(default_factory=list)
+    prior_std: dict = field(default_factory=dict)
+    prior_mean: dict = field(default_factory=dict)
+    weighting: str = "marginal"
+    prior_curvature: dict = field(default_factory=dict)
+    posterior_std_error: dict = field(default_factory=dict)
+    data_weight: dict = field(default_factory=dict)
+    status: dict = field(default_factory=dict)
+    gradient: dict = field(default_factory=dict)
+    box: dict | None = None
+    at_bound: list = field(default_factory=list)
 
     @property
     def undetermined(self) -> list:
         return [k for k in RATIOS if k not in self.determined]
 
+    @property
+    def held_at_prior(self) -> list:
+        """The ratios the data leaves at the prior (status "held at the prior")."""
+        return [k for k in RATIOS if self.status.get(k) == "held at the prior"]
+
     def to_json(self) -> dict:
-        """A plain dict for a report; ``not_determined`` and ``summary`` say in words which
-        ratios the trajectory does not determine."""
+        """A plain dict for a report; ``not_determined``, ``held_at_prior`` and ``summary`` say
+        in words which ratios the trajectory does not determine and where they ended."""
         def f(v):
             return None if v is None or not math.isfinite(v) else float(v)
 
         bad = self.undetermined
         if bad:
-            words = ", ".join(f"{k}/density (relative standard error {self.relative_std_error[k]:.3g})" for k in bad)
-            summary = f"NOT determined by this trajectory (threshold {self.threshold:g}): {words}"
+            words = []
+            for k in bad:
+                w = f"{k}/density (relative standard error {self.relative_std_error[k]:.3g}"
+                st = self.status.get(k, "not determined")
+                if st == "held at the prior":
+                    w += f"; held at the prior, data weight {self.data_weight[k]:.2f}"
+                elif st == "partly determined":
+                    w += f"; pulled towards the prior, data weight {self.data_weight[k]:.2f}"
+                words.append(w + ")")
+            summary = f"NOT determined by this trajectory (threshold {self.threshold:g}): {', '.join(words)}"
         else:
             summary = f"all three ratios determined (relative standard error < {self.threshold:g})"
+        if self.at_bound:
+            summary += f"; at the box bound: {', '.join(self.at_bound)}"
         return {
             "material": dataclasses.asdict(self.material),
             "ratios": {k: float(v) for k, v in self.ratios.items()},
@@ -363,6 +423,15 @@ class MaterialFit:
             "noise_m": self.noise,
             "determined": list(self.determined), "not_determined": bad, "threshold": self.threshold,
             "scaling_curvature": f(self.scaling_curvature),
+            "prior": {"std_log": {k: (None if v is None else float(v)) for k, v in self.prior_std.items()},
+                      "mean_ratios": {k: float(v) for k, v in self.prior_mean.items()},
+                      "weighting": self.weighting,
+                      "box": None if self.box is None else {k: [f(a), f(b)] for k, (a, b) in self.box.items()}},
+            "prior_curvature": {k: f(v) for k, v in self.prior_curvature.items()},
+            "posterior_std_error": {k: f(v) for k, v in self.posterior_std_error.items()},
+            "data_weight": {k: f(v) for k, v in self.data_weight.items()},
+            "status": dict(self.status), "held_at_prior": self.held_at_prior, "at_bound": list(self.at_bound),
+            "gradient_nats": {k: f(v) for k, v in self.gradient.items()},
             "history_rms_mm": [float(v) for v in self.history],
             "summary": summary,
         }
@@ -415,13 +484,73 @@ def _params(density: float, theta: np.ndarray) -> np.ndarray:
     return np.concatenate([[density], density * np.exp(theta)])
 
 
-def _statistics(J4: np.ndarray, r: np.ndarray, loss: float, n: int, noise: float | None, threshold: float):
+
+# ---------------------------------------------------------------------------------- the prior
+def _prior_std(prior_std) -> np.ndarray:
+    """(3,) std of each log-ratio's prior, inf where there is none (``prior_std`` None, inf, a
+    number for all three, a dict by ratio name (missing names get PRIOR_STD) or 3 numbers)."""
+    if prior_std is None:
+        return np.full(3, np.inf)
+    if isinstance(prior_std, dict):
+        unknown = sorted(set(prior_std) - set(RATIOS))
+        if unknown:
+            raise PicaError(f"prior_std: unknown ratio(s) {unknown} (expected a dict over {', '.join(RATIOS)})")
+        vals = [prior_std.get(k, PRIOR_STD) for k in RATIOS]
+    elif isinstance(prior_std, (list, tuple, np.ndarray)):
+        if len(prior_std) != 3:
+            raise PicaError(f"prior_std: expected one number or 3 (for {', '.join(RATIOS)}), got {len(prior_std)}")
+        vals = list(prior_std)
+    else:
+        vals = [prior_std] * 3
+    out = np.empty(3)
+    for i, (k, v) in enumerate(zip(RATIOS, vals)):
+        v = math.inf if v is None else v
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not v > 0:
+            raise PicaError(f"prior_std[{k}]: expected a positive standard deviation of log({k}/density) "
+                            f"(inf or None: no prior), got {v!r}")
+        out[i] = float(v)
+    return out
+
+
+def _log_box(box) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi) (3,) log-ratio bounds from ``box`` ({ratio: (lo, hi)} in the ratios' units;
+    None: unbounded)."""
+    if box is None:
+        return np.full(3, -np.inf), np.full(3, np.inf)
+    if not isinstance(box, dict) or set(box) != set(RATIOS):
+        raise PicaError(f"box: expected a dict {{ratio: (lo, hi)}} over exactly {', '.join(RATIOS)}, got {box!r}")
+    lo, hi = np.empty(3), np.empty(3)
+    for i, k in enumerate(RATIOS):
+        try:
+            a, b = (float(v) for v in box[k])
+        except (TypeError, ValueError):
+            raise PicaError(f"box[{k}]: expected (lo, hi), got {box[k]!r}") from None
+        if not (0 < a < b) or math.isnan(b):
+            raise PicaError(f"box[{k}]: expected 0 < lo < hi, got ({a!r}, {b!r})")
+        lo[i], hi[i] = math.log(a), math.log(b)
+    return lo, hi
+
+
+def _penalised(loss: float, theta, theta0, w, n: int, noise: float | None) -> tuple[float, float]:
+    """(Phi m^2, F nats) at the Eq. 18 sum ``loss`` m^2 and log-ratios theta (3,): F the negative
+    log posterior up to a constant (see :func:`fit_material`), Phi = Eq. 18 penalised by the
+    prior, a monotone function of F in m^2 (= loss without a prior) that the steps are
+    accepted and stopped on."""
+    z2 = float(np.sum(np.where(w > 0, w * (np.asarray(theta) - theta0) ** 2, 0.0)))
+    if noise is not None:
+        return loss + noise ** 2 * z2, 0.5 * loss / noise ** 2 + 0.5 * z2
+    s = max(loss, 1e-300)  # an exactly reproduced trajectory: the prior is irrelevant
+    return s * math.exp(z2 / n), 0.5 * n * math.log(s) + 0.5 * z2
+
+
+def _statistics(J4: np.ndarray, r: np.ndarray, loss: float, n: int, noise: float | None, threshold: float,
+                w: np.ndarray):
     A4 = J4.T @ J4
     A = A4[1:, 1:]
     s2 = noise ** 2 if noise is not None else loss / max(n - 3, 1)
-    w, V = np.linalg.eigh(A)
-    ok = w > 1e-12 * max(w.max(), 1e-300)
-    inv = (V[:, ok] / w[ok]) @ V[:, ok].T
+    w_, V = np.linalg.eigh(A)
+    ok = w_ > 1e-12 * max(w_.max(), 1e-300)
+    inv = (V[:, ok] / w_[ok]) @ V[:, ok].T
     var = s2 * np.diag(inv)
     # a direction in the null space of A is not determined at all
     null = (V[:, ~ok] ** 2).sum(1) > 1e-6
@@ -431,19 +560,54 @@ def _statistics(J4: np.ndarray, r: np.ndarray, loss: float, n: int, noise: float
     u = np.ones(4)
     scaling = float(u @ A4 @ u / max(np.diag(A4).max(), 1e-300))
     curv = np.diag(A)
+    # the posterior precision (per unit log-ratio squared): data / s^2 plus the prior's
+    P = A / max(s2, 1e-300) + np.diag(w)
+    pw, PV = np.linalg.eigh(P)
+    pok = pw > 1e-12 * max(pw.max(), 1e-300)
+    pvar = np.diag((PV[:, pok] / pw[pok]) @ PV[:, pok].T)
+    pnull = (PV[:, ~pok] ** 2).sum(1) > 1e-6
+    post = np.where(pnull, np.inf, np.sqrt(np.maximum(pvar, 0.0)))
+    dweight = np.where(w > 0, np.clip(1.0 - pvar * w, 0.0, 1.0), np.where(null, 0.0, 1.0))
+    status = {}
+    for k, rk, wk, dk in zip(RATIOS, rel, w, dweight):
+        status[k] = ("determined" if rk < threshold else "not determined" if wk == 0
+                     else "held at the prior" if dk < 0.5 else "partly determined")
     return dict(curvature={k: float(v) for k, v in zip(RATIOS, curv)},
                 sensitivity_mm={k: float(1e3 * math.sqrt(v / n)) for k, v in zip(RATIOS, curv)},
                 relative_std_error={k: float(v) for k, v in zip(RATIOS, rel)},
                 correlation=corr.tolist(), determined=[k for k, v in zip(RATIOS, rel) if v < threshold],
-                scaling_curvature=scaling)
+                scaling_curvature=scaling,
+                prior_curvature={k: float(s2 * v) for k, v in zip(RATIOS, w)},
+                posterior_std_error={k: float(v) for k, v in zip(RATIOS, post)},
+                data_weight={k: float(v) for k, v in zip(RATIOS, dweight)}, status=status)
+
+
+def _ratios_of(mat: Material, where: str) -> np.ndarray:
+    """(3,) log(stiffness / density) of a Material, refusing non-positive values."""
+    stiff = np.array([mat.stretch, mat.shear, mat.bending], np.float64)
+    rho = float(mat.density)
+    if not (rho > 0 and math.isfinite(rho)) or not (np.isfinite(stiff).all() and (stiff > 0).all()):
+        raise PicaError(f"material fit: {where}: density and stretch, shear, bending must be positive, got "
+                        f"density {rho!r}, {dict(zip(RATIOS, stiff.tolist()))}")
+    return np.log(stiff / rho)
+
+
+def _check_in_box(theta, lo, hi, where: str) -> None:
+    for k, t, a, b in zip(RATIOS, theta, lo, hi):
+        if not a - 1e-12 <= t <= b + 1e-12:
+            raise PicaError(f"material fit: {where}: {k}/density = {math.exp(t):.4g} is outside the fit's box "
+                            f"[{math.exp(a):.4g}, {math.exp(b):.4g}] (RATIO_BOX, from the documented material "
+                            f"ranges); pass box=None to fit without it")
 
 
 def fit_material(model: ClothModel, frames: list, trajectory, dt: float, density: float | None = None,
                  init: Material | None = None, iters: int = 20, progress: bool = False,
                  stepper: ImplicitEulerStepper | None = None, noise: float | None = None,
                  threshold: float = DETERMINED_REL_STD, lm_damping: float = 1e-3, step_tol: float = 1e-5,
-                 ftol: float = 1e-4, warm_start: bool = True) -> MaterialFit:
-    """Fit the stiffness-to-density ratios to a trajectory by Levenberg-Marquardt on Eq. 18.
+                 ftol: float = 1e-4, warm_start: bool = True, prior_std=PRIOR_STD,
+                 prior_mean: Material | None = None, box: dict | None = RATIO_BOX) -> MaterialFit:
+    """Fit the stiffness-to-density ratios to a trajectory: the MAP estimate of Eq. 18 under a
+    Gaussian prior on the log-ratios, by Levenberg-Marquardt.
 
     model: the garment; frames: T BodyFrames (the body at each trajectory frame); trajectory
     (T,N,3) m, frames dt s apart (T >= 3; steps t = 1..T-2 enter the objective, free vertices
@@ -452,14 +616,29 @@ def fit_material(model: ClothModel, frames: list, trajectory, dt: float, density
     friction are held. iters: at most this many accepted Gauss-Newton steps (iters=0 only
     evaluates the start). stepper: an ImplicitEulerStepper with substeps=1 (default
     :func:`fit_stepper`): simulate the truth with the same settings. noise: the trajectory's
-    noise std per coordinate (m) for the standard errors (default: estimated from the
-    residual). threshold: relative standard error under which a ratio counts as determined.
-    Steps are accepted only when Eq. 18 decreases (the damping grows x4 on a rejection, up to
+    noise std per coordinate (m), for the prior's weight and the standard errors (default:
+    estimated from the residual). threshold: data-only relative standard error under which a
+    ratio counts as determined.
+
+    The prior: theta_k = log(ratio_k) ~ N(theta0_k, prior_std_k^2), theta0 the ratios of
+    ``prior_mean`` (default ``init``), prior_std in log units (default PRIOR_STD = log 3: a
+    factor of 3 either way at one std; a number, 3 numbers or a dict by ratio; None or inf: no
+    prior, the unregularised least squares). With residuals r (n,) m i.i.d. N(0, s^2) the
+    fit minimises the negative log posterior F = RSS / (2 s^2) + 0.5 sum_k z_k^2,
+    z = (theta - theta0) / prior_std, when ``noise`` = s is given. Otherwise s is
+    marginalised out (Jeffreys prior 1/s): F = (n/2) log RSS + 0.5 sum_k z_k^2, whose
+    stationary point is the MAP estimate with s^2 = RSS / n at the solution. Each step solves
+    (J^T J + s^2 W + lambda D) d = -(J^T r + s^2 W (theta - theta0)), W = diag(1 /
+    prior_std^2), s^2 = RSS / n at the current point. box: {ratio: (lo, hi)} the ratios are
+    clamped to (default RATIO_BOX; None: unbounded); the start and the prior mean must lie
+    in it. Steps at a bound drop the coordinates that would leave it.
+
+    Steps are accepted only when F decreases (the damping grows x4 on a rejection, up to
     MAX_REJECTIONS times, and shrinks /3 on an acceptance); the fit stops when a step changes
     every log-ratio by less than ``step_tol``, when an accepted step or the Gauss-Newton model's
-    prediction lowers Eq. 18 by less than the fraction ``ftol``, or when no trial lowers it
-    (``stop_reason`` says which). warm_start: start each step's Newton from the previous
-    evaluation's solution of that step."""
+    prediction lowers the penalised Eq. 18 (Eq. 18 without a prior) by less than the fraction
+    ``ftol``, or when no trial lowers it (``stop_reason`` says which). warm_start: start each
+    step's Newton from the previous evaluation's solution of that step."""
     trajectory = np.asarray(trajectory, np.float64)
     N = model.num_vertices
     if trajectory.ndim != 3 or trajectory.shape[1:] != (N, 3) or len(trajectory) < 3:
@@ -470,55 +649,67 @@ def fit_material(model: ClothModel, frames: list, trajectory, dt: float, density
         raise PicaError(f"cloth '{model.name}': the trajectory is not finite")
     if isinstance(iters, bool) or not isinstance(iters, int) or iters < 0:
         raise PicaError(f"iters must be an integer >= 0, got {iters!r}")
+    if noise is not None and not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise > 0):
+        raise PicaError(f"noise: expected a positive noise std per coordinate in m, got {noise!r}")
     base = dataclasses.replace(init or model.material)
     rho = float(base.density if density is None else density)
-    stiff = np.array([base.stretch, base.shear, base.bending], np.float64)
-    if not (rho > 0 and math.isfinite(rho)) or not (np.isfinite(stiff).all() and (stiff > 0).all()):
-        raise PicaError(f"material fit: density and the start stretch, shear, bending must be positive, got "
-                        f"density {rho!r}, {dict(zip(RATIOS, stiff.tolist()))}")
+    if not (rho > 0 and math.isfinite(rho)):
+        raise PicaError(f"material fit: density must be positive, got density {rho!r}")
+    theta = _ratios_of(base, "init")
+    theta0 = theta.copy() if prior_mean is None else _ratios_of(prior_mean, "prior_mean")
+    sig = _prior_std(prior_std)
+    w = np.where(np.isfinite(sig), 1.0 / sig ** 2, 0.0)  # the prior's precision per unit log-ratio^2
+    lo, hi = _log_box(box)
+    _check_in_box(theta, lo, hi, "init")
+    if (w > 0).any():
+        _check_in_box(theta0, lo, hi, "prior_mean")
     stepper = stepper or fit_stepper()
     _check_stepper(stepper)
-    theta = np.log(stiff / base.density)
     base.density = rho
     prob = _Problem(model, frames, trajectory, dt, stepper, base, warm_start)
+    n = prob.n
     steps, r, loss = prob.simulate(_params(rho, theta))
     prob.keep(steps)
     loss0 = loss
+    phi, F = _penalised(loss, theta, theta0, w, n, noise)
+    F0, prior0 = F, 0.5 * float(np.sum(w * (theta - theta0) ** 2))
     J4 = prob.jacobian(steps, _params(rho, theta))
     lam = float(lm_damping)
-    n = prob.n
     history = [1e3 * math.sqrt(loss / n)]
     accepted, stop = 0, "iters"
     bar = tqdm(total=iters, desc="fit_material", unit="it", disable=not progress)
     try:
         while accepted < iters:
             J = J4[:, 1:]
-            A, g = J.T @ J, J.T @ r
+            s2 = noise ** 2 if noise is not None else loss / n  # the prior's weight in Eq. 18's units
+            A = J.T @ J + s2 * np.diag(w)
+            g = J.T @ r + s2 * w * (theta - theta0)
             D = np.maximum(np.diag(A), 1e-30 * max(np.diag(A).max(), 1e-300))
+            lin = loss + s2 * float(np.sum(w * (theta - theta0) ** 2))  # the quadratic model's value at d = 0
             why = "no decrease"  # unless a trial below lowers the objective
             for _ in range(MAX_REJECTIONS + 1):
-                d = np.linalg.solve(A + lam * np.diag(D), -g)
+                d = _box_step(A + lam * np.diag(D), g, theta, lo, hi)
                 big = np.abs(d).max()
-                if big > MAX_LOG_STEP:
-                    d *= MAX_LOG_STEP / big
                 if big < step_tol:
                     why = "step below step_tol"
                     break
-                if -(g @ d + 0.5 * d @ A @ d) < ftol * loss:
+                if -(g @ d + 0.5 * d @ A @ d) < ftol * lin:
                     why = "predicted decrease below ftol"
                     break
                 try:
                     t_steps, t_r, t_loss = prob.simulate(_params(rho, theta + d))
+                    t_phi, t_F = _penalised(t_loss, theta + d, theta0, w, n, noise)
                 except PicaError:
-                    t_loss = math.inf
-                if t_loss < loss:
+                    t_phi = math.inf
+                if t_phi < phi:
                     why = None
                     break
                 lam *= 4.0
             if why is not None:  # a minimum to the solver's precision
                 stop = why
                 break
-            theta, steps, r, dec, loss = theta + d, t_steps, t_r, (loss - t_loss) / loss, t_loss
+            dec = (phi - t_phi) / phi
+            theta, steps, r, loss, phi, F = np.clip(theta + d, lo, hi), t_steps, t_r, t_loss, t_phi, t_F
             prob.keep(steps)
             J4 = prob.jacobian(steps, _params(rho, theta))
             lam = max(lam / 3.0, 1e-9)
@@ -531,7 +722,7 @@ def fit_material(model: ClothModel, frames: list, trajectory, dt: float, density
                 break
     finally:
         bar.close()
-    stats = _statistics(J4, r, loss, n, noise, threshold)
+    stats = _statistics(J4, r, loss, n, noise, threshold, w)
     p = _params(rho, theta)
     resid = prob.residual_step
     if resid > RESIDUAL_STEP_WARN:
@@ -544,12 +735,46 @@ def fit_material(model: ClothModel, frames: list, trajectory, dt: float, density
                               bending=float(p[3]))
     objective = {"initial": loss0 / n, "final": loss / n, "initial_rms_mm": 1e3 * math.sqrt(loss0 / n),
                  "final_rms_mm": 1e3 * math.sqrt(loss / n), "eq18_initial": loss0, "eq18_final": loss,
-                 "unit": "m^2 per free vertex coordinate (mean squared one-step error); rms in mm"}
+                 "map_initial": F0, "map_final": F, "prior_initial": prior0,
+                 "prior_final": 0.5 * float(np.sum(w * (theta - theta0) ** 2)),
+                 "unit": "m^2 per free vertex coordinate (mean squared one-step error); rms in mm; map and prior "
+                         "in nats (negative log posterior up to a constant)"}
+    # d F / d theta: the data part is J^T r / s^2 with s^2 = noise^2, or RSS / n (marginal)
+    grad = J4[:, 1:].T @ r / (noise ** 2 if noise is not None else max(loss, 1e-300) / n) + w * (theta - theta0)
+    at_bound = [k for k, t, a, b in zip(RATIOS, theta, lo, hi) if t <= a + 1e-9 or t >= b - 1e-9]
     return MaterialFit(mat, {f"{k}/density": float(math.exp(v)) for k, v in zip(RATIOS, theta)}, objective,
                        accepted, prob.evaluations, stats["curvature"], stats["sensitivity_mm"],
                        stats["relative_std_error"], stats["correlation"], stats["determined"],
                        stats["scaling_curvature"], float(threshold), prob.T - 2, n, stop != "iters", stop,
-                       resid, noise, history)
+                       resid, noise, history,
+                       prior_std={k: (float(v) if math.isfinite(v) else None) for k, v in zip(RATIOS, sig)},
+                       prior_mean={k: float(math.exp(v)) for k, v in zip(RATIOS, theta0)},
+                       weighting="noise" if noise is not None else "marginal",
+                       prior_curvature=stats["prior_curvature"], posterior_std_error=stats["posterior_std_error"],
+                       data_weight=stats["data_weight"], status=stats["status"],
+                       gradient={k: float(v) for k, v in zip(RATIOS, grad)},
+                       box=None if box is None else {k: (float(box[k][0]), float(box[k][1])) for k in RATIOS},
+                       at_bound=at_bound)
+
+
+def _box_step(M: np.ndarray, g: np.ndarray, theta, lo, hi) -> np.ndarray:
+    """The damped Gauss-Newton step d (3,) solving M d = -g, with the coordinates that sit on a
+    bound and would leave the box held (re-solved without them), at most MAX_LOG_STEP in
+    every coordinate, and clipped into the box."""
+    free = np.ones(3, bool)
+    for _ in range(3):
+        d = np.zeros(3)
+        i = np.nonzero(free)[0]
+        if len(i):
+            d[i] = np.linalg.solve(M[np.ix_(i, i)], -g[i])
+        out = free & (((theta <= lo + 1e-12) & (d < 0)) | ((theta >= hi - 1e-12) & (d > 0)))
+        if not out.any():
+            break
+        free &= ~out
+    big = np.abs(d).max()
+    if big > MAX_LOG_STEP:
+        d = d * (MAX_LOG_STEP / big)
+    return np.clip(theta + d, lo, hi) - theta
 
 
 def trajectory_objective(model: ClothModel, frames: list, trajectory, dt: float, params,
@@ -557,9 +782,27 @@ def trajectory_objective(model: ClothModel, frames: list, trajectory, dt: float,
     """Eq. 18 as the fit's mean squared one-step error per free vertex coordinate (m^2) at the
     physical parameters params (4,) = (density, stretch, shear, bending), damping and friction
     the model's (steps from the inertial guess, no warm start)."""
+    return _objective(model, frames, trajectory, dt, params, stepper)[0]
+
+
+def map_objective(model: ClothModel, frames: list, trajectory, dt: float, params, prior_mean: Material,
+                  prior_std=PRIOR_STD, noise: float | None = None,
+                  stepper: ImplicitEulerStepper | None = None) -> float:
+    """The objective :func:`fit_material` minimises, F (nats, the negative log posterior up to a
+    constant), at params (4,) = (density kg/m^2, stretch N/m, shear N/m, bending N*m) with the
+    prior centred on ``prior_mean``'s ratios and ``prior_std`` (log units; None: no prior) and
+    the noise std ``noise`` m (None: marginalised). Steps as in :func:`trajectory_objective`."""
+    mse, n = _objective(model, frames, trajectory, dt, params, stepper)
+    p = np.asarray(params, np.float64)
+    sig = _prior_std(prior_std)
+    w = np.where(np.isfinite(sig), 1.0 / sig ** 2, 0.0)
+    theta = np.log(p[1:] / p[0])
+    return _penalised(mse * n, theta, _ratios_of(prior_mean, "prior_mean"), w, n, noise)[1]
+
+
+def _objective(model, frames, trajectory, dt, params, stepper):
     stepper = stepper or fit_stepper()
     _check_stepper(stepper)
     prob = _Problem(model, frames, np.asarray(trajectory, np.float64), dt, stepper, model.material, False)
     _, _, loss = prob.simulate(np.asarray(params, np.float64))
-    return loss / prob.n
-
+    return loss / prob.n, prob.n

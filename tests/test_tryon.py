@@ -162,7 +162,7 @@ def test_tryon_bad_input_names_what_is_wrong(tiny_run, tmp_path, capsys):
     t = tool("tryon")
     assert t.main([str(tiny_run), "--garment", str(tmp_path / "nope"), "--motion", "walk",
                    "--out", str(tmp_path / "o")]) == 2
-    assert "not a fit's run folder" in capsys.readouterr().err
+    assert "neither a fit's run folder nor a mesh file" in capsys.readouterr().err
     assert t.main([str(tiny_run), "--garment", str(tiny_run), "--out", str(tmp_path / "o")]) == 2
     assert "--motion is required" in capsys.readouterr().err
     assert t.main(["--garment", str(tiny_run), "--out", str(tmp_path / "o")]) == 2

@@ -46,7 +46,6 @@ def main(argv=None) -> int:
 
     from pica_ti.avatar.animate import animate, load_material, load_motion
     from pica_ti.avatar.run_dir import load_run
-    from pica_ti.cameras import parse_size
     from pica_ti.errors import PicaError
     from pica_ti.io import staged_out_dir
 
@@ -55,13 +54,7 @@ def main(argv=None) -> int:
         if args.frames < 2:
             raise PicaError(f"--frames: expected at least 2 frames, got {args.frames}")
         run = load_run(args.run, args.subject)
-        names_all, _ = run.cameras()
-        names = names_all[:1] if args.views is None else names_all if args.views == "all" else \
-            [v.strip() for v in args.views.split(",") if v.strip()]
-        names, cams = run.cameras(names)
-        if args.size:
-            w, h = parse_size(args.size)
-            cams = [c.resized(w, h) for c in cams]
+        names, cams = run.views(args.views, args.size)
         meta = run.subject_meta()
         fps = args.fps or float(meta.get("fps", 30.0))
         motion = load_motion(args.motion, run.avatar, args.frames, fps)

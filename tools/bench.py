@@ -4,6 +4,8 @@
     python tools/bench.py --out bench.json [--quick] [--only cloth|splat|animate|newton] [--sizes 1k,5k] [--settings implicit,neural]
                           [--run FIT_DIR]
 
+``--only placement`` places and runs the placement hard cases and garments made for bodies
+20% larger or smaller (pica_ti/bench/placement.py; runs only when asked for, about 3 minutes).
 ``--only material`` fits the cloth material back from true trajectories of three materials
 (pica_ti/bench/material.py; runs only when asked for, about 8 minutes). ``--only animate`` times the physics-integrated avatar (LBS body, simulated clothing, Gaussians,
 splatting) at 512x512 with one camera, split per part (pica_ti/bench/animate.py); ``--run``
@@ -36,7 +38,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
-    ap.add_argument("--only", choices=("cloth", "splat", "animate", "material", "newton"),
+    ap.add_argument("--only", choices=("cloth", "splat", "animate", "material", "placement", "newton"),
                     help="one benchmark; 'newton' (the optional Newton VBD/XPBD side-by-side) runs only when named")
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
     ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
@@ -103,6 +105,12 @@ def main(argv=None) -> int:
                 for x in r["rows"]]
         print(table(rows, ["subject", "stretch_err_%", "shear_err_%", "bending_err_%", "rms_mm_initial",
                            "rms_mm_final", "iterations"]))
+    if args.only == "placement":
+        from pica_ti.bench.placement import run_placement_benchmark
+
+        result["placement"] = r = run_placement_benchmark(quick=args.quick)
+        print(table(r["rows"], ["case", "method", "inside_before", "depth_before", "inside_after", "stretch_max",
+                                "area_ratio_min", "seconds", "rollout_penetration_max", "rollout_stretch_max", "error"]))
     atomic_write_json(args.out, result)
     print(f"-> {args.out}")
     return 0

@@ -40,7 +40,6 @@ def _avatar_tryon(args, names_arg):
     from pica_ti.avatar.run_dir import load_run
     from pica_ti.avatar.tryon import exposed_body, try_on
     from pica_ti.body.rig import linear_blend_skinning
-    from pica_ti.cameras import parse_size
     from pica_ti.errors import PicaError
     from pica_ti.io import staged_out_dir
 
@@ -55,13 +54,7 @@ def _avatar_tryon(args, names_arg):
         raise PicaError(f"--garment: {args.garment!r} is neither a fit's run folder nor a mesh file "
                         f"({', '.join(MESH_SUFFIXES)})")
     run_b = None if mesh else load_run(args.garment)
-    names_all, _ = run_a.cameras()
-    names = names_all[:1] if names_arg is None else names_all if names_arg == "all" else \
-        [v.strip() for v in names_arg.split(",") if v.strip()]
-    names, cams = run_a.cameras(names)
-    if args.size:
-        w, h = parse_size(args.size)
-        cams = [c.resized(w, h) for c in cams]
+    names, cams = run_a.views(names_arg, args.size)
     meta = run_a.subject_meta()
     fps = args.fps or float(meta.get("fps", 30.0))
     motion = load_motion(args.motion, run_a.avatar, args.frames, fps)

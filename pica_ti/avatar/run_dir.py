@@ -61,6 +61,20 @@ class FittedRun:
             self.subject()  # raises the error naming the missing folder
         return load_cameras(self.subject_root, names)
 
+    def views(self, spec: str | None = None, size: str | None = None):
+        """(names, cameras) that a tool's ``--views`` and ``--size`` name: ``spec`` None (the
+        first view), "all", or comma-separated camera names; ``size`` "WxH" resizes them."""
+        from pica_ti.cameras import parse_size
+
+        all_names, _ = self.cameras()
+        names = all_names[:1] if spec is None else all_names if spec == "all" else \
+            [v.strip() for v in spec.split(",") if v.strip()]
+        names, cams = self.cameras(names)
+        if size:
+            w, h = parse_size(size)
+            cams = [c.resized(w, h) for c in cams]
+        return names, cams
+
 
 def load_run(path, subject: str | None = None) -> FittedRun:
     """The finished fit in folder ``path``; ``subject`` overrides the subject folder that

@@ -232,6 +232,13 @@ def _cut_garment(body: BodyModel, p: dict, kind: str, where: str, phenotype: dic
     n = mesh_ops.vertex_normals(sv, sf)
     sv = sv + n * p["ease"]
     sv = _smooth(sv, sf, iters=10, lam=0.5)
+    # smoothing pulls concave parts (the crotch, the armpits) into the body. The cut follows this
+    # very body's surface, so projecting those vertices back out is local here (neighbours go
+    # to neighbouring body points), and it leaves the slack that a tight crotch needs in a
+    # stride: the growth placement instead re-rests the crotch taut, and walking then
+    # stretched hard/inside_5mm's pants to 1.66 (limit 1.5)
+    q = TriangleMeshQuery(v, f)
+    sv = push_out_of_body(sv, q, MIN_CLEARANCE)
     return sv, sf
 
 

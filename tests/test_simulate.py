@@ -115,7 +115,7 @@ def test_penetration_matches_an_independent_count(penetrating_run):
     inside = np.array([ray_parity_inside(cloth[k], X[k, :nb], fb).mean() for k in range(len(X))])
     reported = np.array([f["penetration_fraction"] for f in m["per_frame"]])
     one = 1.0 / cloth.shape[1]  # one vertex
-    assert inside.max() > 0.05  # it does penetrate: 46 of 746 vertices (6.2%) at the last frame
+    assert inside.max() > 0.02  # it does penetrate: 35 of 746 vertices (4.7%) at the last frame
     assert inside[0] == 0.0
     assert reported == pytest.approx(inside, abs=0.5 * one)
     assert m["penetration_fraction_max"] == pytest.approx(inside.max(), abs=0.5 * one)

@@ -42,14 +42,12 @@ class FittedRun:
 
     def subject_meta(self) -> dict:
         """The subject's subject.json (fps, background, views), without loading images."""
-        import json as _json
-
         if self.subject_root is None:
             self.subject()
         f = self.subject_root / "subject.json"
         try:
-            return _json.loads(f.read_text())
-        except (OSError, _json.JSONDecodeError) as e:
+            return json.loads(f.read_text())
+        except (OSError, json.JSONDecodeError) as e:
             raise PicaError(f"{f}: cannot be read ({e})") from None
 
     def cameras(self, names: list[str] | None = None):

@@ -54,6 +54,8 @@ def test_a_garment_3cm_inside_is_placed_outside_without_collapsing(body):
     assert (w > 0.5).sum() == 0, f"{(w > 0.5).sum()} vertices inside the body after placement"
     area = mesh_ops.face_areas(out, g.faces) / mesh_ops.face_areas(v, g.faces)
     assert area.min() >= MIN_AREA_RATIO and abs(area.min() - rep.area_ratio_min) < 1e-9
+    turned = (mesh_ops.face_normals(v, g.faces) * mesh_ops.face_normals(out, g.faces)).sum(1) < 0
+    assert rep.inverted_faces == int(turned.sum()) == 0
     mesh_ops.validate_mesh(out, g.faces, "placed")
     # the ablation: the fast path's projection onto the nearest body point, on the same case,
     # sends neighbours to the same body point and collapses their faces

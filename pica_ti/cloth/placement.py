@@ -63,7 +63,8 @@ class PlacementReport:
     deepest vertex inside the body (0 if none); inside_before / inside_after vertex counts
     inside the body; clearance_min_after m smallest signed distance after; start_scale and
     stages of the growth; stretch_max / stretch_min placed-over-authored edge-length ratios;
-    area_ratio_min the smallest placed-over-authored face-area ratio; seconds spent."""
+    area_ratio_min the smallest placed-over-authored face-area ratio; inverted_faces the
+    faces whose normal turned by more than 90 degrees; seconds spent."""
 
     method: str
     depth_before: float
@@ -75,6 +76,7 @@ class PlacementReport:
     stretch_max: float = 1.0
     stretch_min: float = 1.0
     area_ratio_min: float = 1.0
+    inverted_faces: int = 0
     seconds: float = 0.0
 
     def to_json(self) -> dict:
@@ -162,6 +164,8 @@ def place_on_body(v: np.ndarray, f: np.ndarray, body_v: np.ndarray, body_f: np.n
     e, stretch, area = _ratios(v, out, f)
     rep.stretch_max, rep.stretch_min = float(stretch.max()), float(stretch.min())
     rep.area_ratio_min = float(area.min())
+    flipped = (mesh_ops.face_normals(v, f) * mesh_ops.face_normals(out, f)).sum(1) < 0
+    rep.inverted_faces = int(flipped.sum())
     rep.seconds = time.perf_counter() - t0
     if check:
         if rep.stretch_max > MAX_GRADE:
@@ -169,6 +173,11 @@ def place_on_body(v: np.ndarray, f: np.ndarray, body_v: np.ndarray, body_f: np.n
             raise MeshError(f"{where}: placing it on the body stretched edge ({e[i, 0]}, {e[i, 1]}) by "
                             f"x{rep.stretch_max:.2f} (at most x{MAX_GRADE} is graded): the garment is too small for "
                             f"this body; scale it up or cut it for this body")
+        if rep.inverted_faces:
+            i = int(np.flatnonzero(flipped)[0])
+            raise MeshError(f"{where}: placing it on the body turned face {i} {f[i].tolist()} inside out "
+                            f"({rep.inverted_faces} faces in all): the garment folds into the body there; align it "
+                            f"better or give a finer mesh")
         if rep.area_ratio_min < MIN_AREA_RATIO:
             i = int(area.argmin())
             raise MeshError(f"{where}: placing it on the body shrank face {i} {f[i].tolist()} to "

@@ -86,7 +86,7 @@ def test_tryon_swaps_the_clothing_layer_and_its_colours(tiny_run, run_b, tmp_pat
     assert sd.min() > 0, "B's garment placed inside A's body"
     G = A.avatar.body.transforms(torch.from_numpy(mo.rotvec[:1]).float(), torch.from_numpy(mo.root_translation[:1]).float())
     cx = linear_blend_skinning(torch.from_numpy(la.cloth_rest).float(), torch.from_numpy(la.cloth_weights).float(),
-                               G.double().float())[0].numpy()
+                               G)[0].numpy()
     h_ab, mean_ab = clothing_histogram(t.render_gaussians(t.gaussians_at(bx, cx, mo.rotvec[0], cam.center), cam))
     hists = {}
     for name, av in (("A", A.avatar), ("B", B.avatar)):
@@ -167,6 +167,10 @@ def test_tryon_bad_input_names_what_is_wrong(tiny_run, tmp_path, capsys):
     assert "--motion is required" in capsys.readouterr().err
     assert t.main(["--garment", str(tiny_run), "--out", str(tmp_path / "o")]) == 2
     assert "exactly one of RUN_A" in capsys.readouterr().err
+    mesh = str(ROOT / "pica_ti" / "scenes" / "placement" / "meshes" / "skirt_cm_zup.obj")
+    assert t.main([str(tiny_run), "--garment", mesh, "--colour", "red", "--motion", "walk",
+                   "--out", str(tmp_path / "o")]) == 2
+    assert "--colour: expected three numbers in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
 

@@ -22,7 +22,7 @@ scene's body and simulates it (no rendering):
 
 A scene is a name (tools/simulate.py --list) or a YAML file; SCENE_B's first garment, made
 for SCENE_B's body, goes on SCENE_A's body in SCENE_A's motion; a mesh is read in the rest
-pose of SCENE_A's body (see docs/scenes.md for units and up axes). Writes DIR/meshes.xdmf
+pose of SCENE_A's body (--units, --up, --pose, --pins as for the avatar form). Writes DIR/meshes.xdmf
 and DIR/metrics.json. DIR appears only when complete. See docs/avatar.md.
 """
 from __future__ import annotations
@@ -34,18 +34,29 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
-def _avatar_tryon(args, names_arg):
-    from pica_ti.avatar.animate import animate_sim, avatar_layers, load_material, load_motion
-    from pica_ti.io import atomic_write_json, write_png
-    from pica_ti.avatar.run_dir import load_run
-    from pica_ti.avatar.tryon import exposed_body, try_on
-    from pica_ti.body.rig import linear_blend_skinning
+def _parse_colour(spec: str | None) -> list[float]:
     from pica_ti.errors import PicaError
-    from pica_ti.io import staged_out_dir
 
+    if spec is None:
+        return [0.5, 0.5, 0.5]
+    try:
+        c = [float(x) for x in spec.split(",")]
+    except ValueError:
+        c = []
+    if len(c) != 3 or not all(0.0 <= x <= 1.0 for x in c):
+        raise PicaError(f"--colour: expected three numbers in [0, 1] as r,g,b, got {spec!r}")
+    return c
+
+
+def _avatar_tryon(args, names_arg):
     import numpy as np
-    import torch
 
+    from pica_ti.avatar.animate import animate_sim, load_material, load_motion
+    from pica_ti.avatar.run_dir import load_run
+    from pica_ti.avatar.tryon import exposure_report, try_on, try_on_mesh
+    from pica_ti.cloth.material import Material
+    from pica_ti.errors import PicaError
+    from pica_ti.io import atomic_write_json, staged_out_dir, write_png
     from pica_ti.mesh.repair import MESH_SUFFIXES
 
     run_a = load_run(args.run)
@@ -61,12 +72,8 @@ def _avatar_tryon(args, names_arg):
     if args.material and not Path(args.material).is_file():
         raise PicaError(f"--material: {args.material!r} does not exist")
     if mesh:
-        from pica_ti.avatar.tryon import try_on_mesh
-
-        from pica_ti.cloth.material import Material
-
         material, source = load_material(args.material) if args.material else (Material(), "default")
-        colour = [float(c) for c in args.colour.split(",")] if args.colour else [0.5, 0.5, 0.5]
+        colour = _parse_colour(args.colour)
         t = try_on_mesh(run_a.avatar, args.garment, colour, cams, material, units=args.units, up=args.up,
                         pose=args.pose, pins=args.pins, where=f"--garment {args.garment}")
     else:
@@ -80,19 +87,12 @@ def _avatar_tryon(args, names_arg):
                                             "garment": str(Path(args.garment).resolve()),
                                             "motion": args.motion, "material_source": source}, start="rest")
         # where A's body shows that its own garment covered: first and last frame, every camera
-        own = avatar_layers(run_a.avatar, "rest")
-        n = m["frames"]
-        body_x, cloth_x = sim["body_x"], sim["cloth_x"]
-        own_x = linear_blend_skinning(torch.from_numpy(own.cloth_rest), torch.from_numpy(own.cloth_weights),
-                                      sim["setup"].transforms).numpy()
-        exposed = []
-        for f in sorted({0, n - 1}):
-            for name, cam in zip(names, cams):
-                e = exposed_body(run_a.avatar, t, body_x[f], own_x[f], cloth_x[f], motion.rotvec[f], cam)
-                write_png(tmp / "frames" / f"exposed_{name}_{f:04d}.png", np.repeat(e.pop("mask")[..., None], 3, 2)
-                          .astype(np.float32))
-                exposed.append({"frame": f, "view": name, **e})
-        m["tryon"] = {"placement": t.placement.to_json(), "garment_kind": "mesh" if mesh else "avatar", "carried_with_body": t.carried, "exposed_body": exposed,
+        exposed, masks = exposure_report(t, sim, motion, cams, names)
+        for e, mask in zip(exposed, masks):
+            write_png(tmp / "frames" / f"exposed_{e['view']}_{e['frame']:04d}.png",
+                      np.repeat(mask[..., None], 3, 2).astype(np.float32))
+        m["tryon"] = {"placement": t.placement.to_json(), "garment_kind": "mesh" if mesh else "avatar",
+                      "carried_with_body": t.carried, "exposed_body": exposed,
                       "exposed_fraction_max": max(e["exposed_fraction"] for e in exposed)}
         atomic_write_json(tmp / "metrics.json", m)
     ex = m["tryon"]["exposed_fraction_max"]
@@ -103,7 +103,8 @@ def _avatar_tryon(args, names_arg):
 
 
 def _scene_tryon(args):
-    from pica_ti.cloth.garment import load_garment_mesh
+    from pica_ti.avatar.tryon import carry_garment
+    from pica_ti.cloth.garment import finish_garment, load_garment_mesh
     from pica_ti.errors import PicaError
     from pica_ti.io import staged_out_dir
     from pica_ti.sim.rollout import SimulationResult, run_scene, write_result
@@ -117,22 +118,16 @@ def _scene_tryon(args):
         if not other.garments:
             raise PicaError(f"--garment: scene {other.file} has no garment")
         src = other.build_garments()[0]
-        from pica_ti.avatar.tryon import carry_with_body
-
         src_body = other.build_body()
-        v = src.rest_vertices
-        same = src_body.rest_vertices.shape == body.rest_vertices.shape and \
-            bool((src_body.faces == body.faces).all())
-        if same:
-            v = carry_with_body(v, src_body.rest_vertices.numpy().astype("float64"),
-                                body.rest_vertices.numpy().astype("float64"), body.faces.numpy())
-        from pica_ti.cloth.garment import finish_garment
-
-        pins = "none" if len(src.pinned) == 0 else "top"
-        garment = finish_garment(src.name, src.template, v, src.faces, body, src.material, None, pins,
-                                 f"{other.file}: garments[0] on {scene.file}'s body")
+        f64 = lambda b: b.rest_vertices.numpy().astype("float64")  # noqa: E731
+        v, _ = carry_garment(src.rest_vertices, f64(src_body), src_body.faces.numpy(), f64(body), body.faces.numpy())
+        garment = finish_garment(src.name, src.template, v, src.faces, body, src.material, None,
+                                 "none" if len(src.pinned) == 0 else "top",
+                                 f"{other.file}: garments[0] on {scene.file}'s body",
+                                 elastic=None if src.band is None else src.band[1])
     else:
-        garment = load_garment_mesh(g, body, "top", name=g.stem, where=f"--garment {g}")
+        garment = load_garment_mesh(g, body, args.pins, name=g.stem, where=f"--garment {g}", units=args.units,
+                                    up=args.up, pose=args.pose)
     print(garment.placement.summary() if garment.placement is not None else "placement: none needed")
     res: SimulationResult = run_scene(scene, args.stepper, args.frames, progress=not args.quiet, garments=[garment])
     res.metrics["tryon"] = {"garment": str(args.garment), "placement": None if garment.placement is None

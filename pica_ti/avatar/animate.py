@@ -282,7 +282,7 @@ def animate_sim(av: Avatar, motion: Motion, material: Material, cams: list[Camer
     except BaseException:
         videos.close(keep=False)
         raise
-    setup, roll = sim["setup"], sim["rollout"]
+    setup = sim["setup"]
     times = np.arange(n) / fps
     write_xdmf_sequence(out / "meshes.xdmf", {"body": (sim["body_x"], setup.body_faces),
                                               CLOTHING: (sim["cloth_x"], setup.models[0].faces)}, times)

@@ -42,6 +42,15 @@ def carry_with_body(points: np.ndarray, src_body: np.ndarray, dst_body: np.ndarr
     return points + disp
 
 
+def carry_garment(points: np.ndarray, src_body: np.ndarray, src_faces: np.ndarray, dst_body: np.ndarray,
+                  dst_faces: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Garment points (N,3) m made for the body (src_body (V,3), src_faces) moved onto the body
+    (dst_body, dst_faces) by :func:`carry_with_body` when the two share a mesh (same vertex
+    count and faces: Anny bodies of one topology), else unchanged; and whether they were."""
+    same = src_body.shape == dst_body.shape and np.array_equal(src_faces, dst_faces)
+    return (carry_with_body(points, src_body, dst_body, dst_faces) if same else points.copy()), bool(same)
+
+
 def blend_weights(points: np.ndarray, body_v: np.ndarray, body_f: np.ndarray, body_w: np.ndarray) -> np.ndarray:
     """Skinning weights (N,J) for points (N,3) from their nearest point on the body (V,3),
     barycentric blend of its triangle's weights body_w (V,J); rows sum to 1."""
@@ -124,10 +133,7 @@ def try_on(av_a: Avatar, av_b: Avatar, material=None, where_a: str = "avatar A",
     garment's shape while placing it (pica_ti.cloth.material.Material; default the default)."""
     check_same_rig(av_a, av_b, where_a, where_b)
     La, Lb = avatar_layers(av_a, "rest"), avatar_layers(av_b, "rest")
-    cloth = Lb.cloth_rest
-    carried = La.body_rest.shape == Lb.body_rest.shape and np.array_equal(La.body_faces, Lb.body_faces)
-    if carried:
-        cloth = carry_with_body(cloth, Lb.body_rest, La.body_rest, La.body_faces)
+    cloth, carried = carry_garment(Lb.cloth_rest, Lb.body_rest, Lb.body_faces, La.body_rest, La.body_faces)
     heads = av_a.body.bone_heads.double().numpy()
     placed, rep = place_on_body(cloth, Lb.cloth_faces, La.body_rest, La.body_faces, heads,
                                 av_a.body.parents.numpy(), MIN_CLEARANCE, material,
@@ -185,3 +191,27 @@ def try_on_mesh(av_a: Avatar, path, colour, cams, material=None, units="m", up: 
     layers = AvatarLayers(La.body_rest, La.body_faces, La.body_weights, placed, placed.copy(), f, w,
                           np.unique(pinned))
     return TryOn(av_a, MeshClothing(f, k, colour), layers, prep, False)
+
+
+@torch.no_grad()
+def exposure_report(tryon: TryOn, sim: dict, motion, cams: list, names: list[str], frames=None) -> tuple[list, list]:
+    """:func:`exposed_body` of an animated try-on (``sim``: the
+    :func:`pica_ti.avatar.animate.simulate_avatar` dict of ``tryon.layers``) at ``frames``
+    (default the first and the last) in every camera, against A's own clothing skinned from
+    its rest shape. Returns (rows {'frame', 'view', 'exposed_pixels', 'foreground_pixels',
+    'exposed_fraction'}, masks (H,W) bool in the same order)."""
+    from pica_ti.body.rig import linear_blend_skinning
+
+    own_av = tryon.body_avatar
+    own = avatar_layers(own_av, "rest")
+    n = len(sim["body_x"])
+    frames = sorted({0, n - 1}) if frames is None else frames
+    G = sim["setup"].transforms[frames]
+    own_x = linear_blend_skinning(torch.from_numpy(own.cloth_rest), torch.from_numpy(own.cloth_weights), G).numpy()
+    rows, masks = [], []
+    for k, f in enumerate(frames):
+        for name, cam in zip(names, cams):
+            e = exposed_body(own_av, tryon, sim["body_x"][f], own_x[k], sim["cloth_x"][f], motion.rotvec[f], cam)
+            masks.append(e.pop("mask"))
+            rows.append({"frame": int(f), "view": name, **e})
+    return rows, masks

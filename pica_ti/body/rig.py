@@ -25,8 +25,9 @@ log = logging.getLogger(__name__)
 #: Anny topologies from coarsest to finest, with their vertex counts after dropping the
 #: eyes and tongue (measured on anny 0.6.2): see docs/scenes.md.
 ANNY_TOPOLOGIES = ("notoes_collapse3pc", "notoes_collapse5pc", "notoes_collapse10pc", "notoes", "anny")
-PHENOTYPE_KEYS = ("gender", "age", "muscle", "weight", "height", "proportions",
-                  "cupsize", "firmness", "african", "asian", "caucasian")
+#: the phenotype values Anny's rig="anny" model takes (anny 0.6.2 refuses cupsize, firmness
+#: and the ethnicity blends in phenotype_kwargs, so they are refused here, naming the scene)
+PHENOTYPE_KEYS = ("gender", "age", "muscle", "weight", "height", "proportions")
 
 #: body-part names; labels index this tuple
 PART_NAMES = ("head", "torso", "pelvis", "upperarm_l", "upperarm_r", "lowerarm_l", "lowerarm_r",

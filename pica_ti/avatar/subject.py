@@ -2,13 +2,19 @@
 
 Layout (names are fixed; ``VIEW`` is a camera name, ``TTTT`` a 4-digit frame index)::
 
-    subject.json            format, frames, fps, views, holdout, background, body, garment hint
+    subject.json            format, frames, fps, views, holdout, background, labels, body, garment hint
     cameras.json            {VIEW: {K (3x3 px), R (3x3), t (3,) m, width, height}}  OpenCV, world-to-camera
     poses.npz               rotvec (T,J,3) rad, root_translation (T,3) m, bone_names (J,)
     images/VIEW/TTTT.png    RGB 8-bit
     masks/VIEW/TTTT.png     foreground mask, 8-bit grey (255 = person)
-    labels/VIEW/TTTT.png    clothing label, 8-bit grey (255 = clothing); inside the mask
+    labels/VIEW/TTTT.png    clothing label, 8-bit grey (255 = clothing); inside the mask; optional
     gt/                     optional ground truth (synthetic subjects only); the loader ignores it
+
+Labels are optional because real captures have none: a folder without ``labels/`` (or whose
+subject.json says ``"labels": false``) loads with ``Subject.labels = None``. A subject that
+says ``"labels": true`` or has a ``labels/`` folder must have a label for every view and frame.
+``background`` may be absent or null (a real capture's arbitrary background): then no pixel
+outside the masks is checked.
 
 Every problem is reported as a :class:`SubjectError` naming the file, field or view/frame.
 """
@@ -39,15 +45,16 @@ class SubjectError(PicaError):
 @dataclass
 class Subject:
     """A loaded subject. images (V,T,H,W,3), masks (V,T,H,W), labels (V,T,H,W) uint8 in the
-    order of ``views``; cameras a list of Camera in the same order; rotvec (T,J,3) rad,
-    root_translation (T,3) m; meta is subject.json."""
+    order of ``views`` (labels None when the subject has none: real captures); cameras a list
+    of Camera in the same order; rotvec (T,J,3) rad, root_translation (T,3) m; meta is
+    subject.json."""
 
     root: Path
     views: list[str]
     cameras: list[Camera]
     images: np.ndarray
     masks: np.ndarray
-    labels: np.ndarray
+    labels: np.ndarray | None
     rotvec: np.ndarray
     root_translation: np.ndarray
     bone_names: list[str]
@@ -190,8 +197,11 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
     if len(hold) >= len(all_views):
         raise SubjectError(f"{mf}: field 'holdout' leaves no training view")
     bg = meta.get("background")
-    if bg is not None and (not isinstance(bg, list) or len(bg) != 3 or not all(isinstance(x, (int, float)) for x in bg)):
-        raise SubjectError(f"{mf}: field 'background' must be [r, g, b] in [0, 1] or absent, got {bg!r}")
+    if bg is not None and (not isinstance(bg, list) or len(bg) != 3
+                           or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1
+                                      for x in bg)):
+        raise SubjectError(f"{mf}: field 'background' must be [r, g, b] in [0, 1], null or absent, got {bg!r}")
+    has_labels = _declares_labels(root, meta)
     if frames is not None:
         if not 1 <= frames <= T:
             raise SubjectError(f"{root}: asked for {frames} frames, the subject has {T}")
@@ -206,9 +216,10 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
                                "all views must share one image size")
     images = np.empty((len(sel), T, H, W, 3), np.uint8)
     masks = np.empty((len(sel), T, H, W), np.uint8)
-    labels = np.empty((len(sel), T, H, W), np.uint8)
+    labels = np.empty((len(sel), T, H, W), np.uint8) if has_labels else None
+    kinds = ("images", "masks", "labels") if has_labels else ("images", "masks")
     for i, v in enumerate(sel):
-        for kind in ("images", "masks", "labels"):
+        for kind in kinds:
             d = root / kind / v
             if not d.is_dir():
                 raise SubjectError(f"{d}: missing folder for view {v!r} ({kind})")
@@ -216,9 +227,35 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
             where = f"view {v!r}, frame {t}"
             images[i, t] = _read_png(root / "images" / v / frame_name(t), 3, (W, H), where)
             masks[i, t] = _read_png(root / "masks" / v / frame_name(t), 1, (W, H), where)
-            labels[i, t] = _read_png(root / "labels" / v / frame_name(t), 1, (W, H), where)
-            _check_consistent(root, v, t, images[i, t], masks[i, t], labels[i, t], bg)
+            if labels is not None:
+                labels[i, t] = _read_png(root / "labels" / v / frame_name(t), 1, (W, H), where)
+            _check_consistent(root, v, t, images[i, t], masks[i, t], None if labels is None else labels[i, t], bg)
     return Subject(root, sel, cams, images, masks, labels, rotvec[:T], root_tr[:T], bones, meta)
+
+
+def _declares_labels(root: Path, meta: dict) -> bool:
+    """Whether the subject has clothing labels: subject.json's 'labels' (true/false) when
+    given, else whether a labels/ folder exists."""
+    mf, ld = root / "subject.json", root / "labels"
+    flag = meta.get("labels")
+    if flag is None:
+        return ld.is_dir()
+    if not isinstance(flag, bool):
+        raise SubjectError(f"{mf}: field 'labels' must be true, false or absent, got {flag!r}")
+    if not flag and ld.exists():
+        raise SubjectError(f"{mf}: field 'labels' is false but {ld} exists; remove the folder or set 'labels' to true")
+    return flag
+
+
+def background_mismatch(img: np.ndarray, mask: np.ndarray, bg) -> tuple[int, int]:
+    """(pixels outside the mask that are not the background ``bg`` ([r,g,b] in [0,1]) within
+    BG_TOLERANCE, pixels outside the mask) of an (H,W,3) uint8 image and its (H,W) mask; a
+    view is inconsistent when the first exceeds BG_BAD_FRACTION of the second."""
+    outside = mask == 0
+    if not outside.any():
+        return 0, 0
+    diff = np.abs(img.astype(np.float32) / 255.0 - np.asarray(bg, np.float32)).max(-1)
+    return int(((diff > BG_TOLERANCE) & outside).sum()), int(outside.sum())
 
 
 def _load_poses(path: Path, T: int):
@@ -244,21 +281,19 @@ def _load_poses(path: Path, T: int):
 
 def _check_consistent(root: Path, v: str, t: int, img, mask, label, bg) -> None:
     """Labels must lie inside the mask; with a declared background, pixels outside the mask
-    must show it (a mask that disagrees with its image)."""
-    lf = root / "labels" / v / frame_name(t)
-    over = label.astype(np.int16) - mask.astype(np.int16) > round(LABEL_SLACK * 255)
-    if over.any():
-        y, x = np.argwhere(over)[0]
-        raise SubjectError(f"{lf}: clothing label outside the foreground mask at {int(over.sum())} pixels "
-                           f"(first at x={x}, y={y}); labels must be a subset of masks/{v}/{frame_name(t)}")
+    must show it (a mask that disagrees with its image). ``label`` None: the subject has no
+    labels."""
+    if label is not None:
+        lf = root / "labels" / v / frame_name(t)
+        over = label.astype(np.int16) - mask.astype(np.int16) > round(LABEL_SLACK * 255)
+        if over.any():
+            y, x = np.argwhere(over)[0]
+            raise SubjectError(f"{lf}: clothing label outside the foreground mask at {int(over.sum())} pixels "
+                               f"(first at x={x}, y={y}); labels must be a subset of masks/{v}/{frame_name(t)}")
     if bg is None:
         return
-    outside = mask == 0
-    if not outside.any():
-        return
-    diff = np.abs(img.astype(np.float32) / 255.0 - np.asarray(bg, np.float32)).max(-1)
-    bad = (diff > BG_TOLERANCE) & outside
-    if bad.sum() > BG_BAD_FRACTION * outside.sum():
+    bad, outside = background_mismatch(img, mask, bg)
+    if bad > BG_BAD_FRACTION * outside:
         raise SubjectError(f"{root / 'masks' / v / frame_name(t)}: disagrees with images/{v}/{frame_name(t)}: "
-                           f"{int(bad.sum())} pixels outside the mask ({100 * bad.sum() / outside.sum():.1f}%) "
+                           f"{bad} pixels outside the mask ({100 * bad / outside:.1f}%) "
                            f"are not the background {bg} declared in subject.json")

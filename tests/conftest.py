@@ -70,13 +70,15 @@ def body():
 def tiny_subject(tmp_path_factory):
     """A synthetic subject shared by the subject, fit and avatar tests: the default scene, 3
     ring views (cam01 held out), 3 frames, 48x40 pixels, and the test motion 'spin' in
-    test/spin/ (about 25 s to make)."""
+    test/spin/ (about 25 s to make). It declares the true pose and shape (no estimate
+    errors), so that the tests built on it measure what they did before estimates existed;
+    tests/test_estimates.py has subjects with the default errors."""
     from pica_ti.sim.scene import load_scene
     from pica_ti.avatar.synth import make_subject
 
     out = tmp_path_factory.mktemp("subject") / "tiny"
     make_subject(load_scene("default"), out, 3, 1, (48, 40), 3, supersample=2, progress=False,
-                 test_motions=["spin"])
+                 test_motions=["spin"], pose_noise=0.0, root_noise=0.0, shape_noise=0.0)
     return out
 
 

@@ -68,13 +68,23 @@ def test_view_direction_is_canonicalised_by_each_gaussian_rotation(avatar):
         assert torch.allclose(seen["d"].norm(dim=1), torch.ones(len(d)), atol=1e-5)
 
 
-def test_every_learnable_group_gets_a_gradient(avatar):
-    av, s = avatar
-    cfg = FitConfig(lambda_collision=1e4)
+def test_every_learnable_group_gets_a_gradient(tiny_subject):
+    """Every optimiser group of the fit, including the shape correction and the smooth pose
+    correction, gets a gradient; the per-frame pose correction only at the rendered frame
+    (with the temporal smoothness term off: it couples neighbouring frames by design)."""
+    from pica_ti.avatar.fit import start_avatar
+
+    s = load_subject(tiny_subject)
+    torch.manual_seed(0)
+    cfg = FitConfig(lambda_collision=1e4, lambda_pose_smooth=0.0, pose_basis=2)
+    av = start_avatar(s, cfg, s.split()[0])
+    assert av.shape_delta.numel() == 6 and av.pose_coef.shape[0] == 2
     # move the deformation MLPs' output layers off zero so their inputs get gradients too
     with torch.no_grad():
         for m in (av.deform_body, av.deform_cloth):
             m.out.weight.normal_(0, 1e-3)
+    with torch.no_grad():  # the shape correction's gradient is checked off its start too
+        av.shape_delta.fill_(0.01)
     av.zero_grad()
     L = step_losses(av, s, 1, 0, cfg)
     L["total"].backward()
@@ -82,6 +92,8 @@ def test_every_learnable_group_gets_a_gradient(avatar):
         total = sum(float(p.grad.abs().sum()) for p in group["params"] if p.grad is not None)
         assert total > 0, group["name"]
     assert float(av.pose_delta.grad[1].abs().sum()) > 0 and float(av.pose_delta.grad[0].abs().sum()) == 0
+    untracked = av.pose_mask == 0                      # bones an estimator does not give stay as given
+    assert untracked.sum() == av.body.num_bones - 20 and float(av.pose_delta.grad[1][untracked].abs().sum()) == 0
 
 
 def test_clothing_layer_from_a_given_mesh(avatar, tiny_subject, tmp_path):

@@ -84,6 +84,24 @@ def test_fit_refuses_bad_numbers_and_leaves_no_folder(flag, value, tmp_path, tin
     assert not out.exists()
 
 
+@pytest.mark.parametrize("args,words", [
+    (["--set", "lambda_mask"], ["--set", "NAME=NUMBER"]),
+    (["--set", "no_such=1"], ["--set", "no_such"]),
+    (["--set", "lambda_mask=abc"], ["--set", "not a number"]),
+    (["--garment-params", "length=0.5"], ["--garment-params", "needs --garment-template"]),
+    (["--garment-template", "skirt", "--garment-params", "length"], ["--garment-params", "name=number"]),
+    (["--garment-template", "skirt", "--garment-params", "lenght=0.5"], ["lenght"]),
+    (["--garment-template", "cape"], ["cape"]),
+    (["--garment-template", "skirt", "--garment-mesh", "x.obj"], ["--garment-mesh and --garment-template"]),
+])
+def test_fit_refuses_bad_overrides_and_templates_naming_them(args, words, tmp_path, tiny_subject):
+    """--set, --garment-template and --garment-params: a malformed or unknown name is one line
+    naming the flag and the offending text, and no folder is left."""
+    out = tmp_path / "fit"
+    refused(tool("fit", tiny_subject, "--out", out, "--iters", "1", *args), *words)
+    assert not out.exists()
+
+
 def test_a_fit_that_fails_after_starting_leaves_no_folder(tmp_path, tiny_subject):
     """An error raised inside the fit (here: a garment template file that does not exist)
     removes the output folder the run created."""

@@ -144,6 +144,6 @@ def test_make_subject_resume_renders_only_what_is_missing(copy, monkeypatch):
 
     monkeypatch.setattr(pica_ti.sim.rollout, "run_scene", no_sim)
     make_subject(load_scene("default"), copy, VIEWS, 1, SIZE, FRAMES, supersample=2, progress=False, resume=True,
-                 test_motions=["spin"])  # the settings tiny_subject was made with
+                 test_motions=["spin"], pose_noise=0.0, root_noise=0.0, shape_noise=0.0)  # tiny_subject's settings
     assert (copy / "images" / "cam01" / "0002.png").read_bytes() == want
     assert load_subject(copy).frames == FRAMES

@@ -32,7 +32,8 @@ def run_b(tmp_path_factory):
     assert default in text
     scene = d / "b.yaml"
     scene.write_text(text.replace(default, "phenotype: {gender: 0.0, age: 0.5, weight: 0.9, height: 0.3}"))
-    make_subject(load_scene(scene), d / "B", 3, 1, (48, 40), 3, supersample=2, progress=False, garment_hue=1)
+    make_subject(load_scene(scene), d / "B", 3, 1, (48, 40), 3, supersample=2, progress=False, garment_hue=1,
+                 pose_noise=0.0, root_noise=0.0, shape_noise=0.0)  # the truth, as tiny_subject
     out = d / "runB"
     assert tool("fit").main([str(d / "B"), "--out", str(out), "--iters", "120", "--quiet"]) == 0
     return out

@@ -2,12 +2,18 @@
 """Fit a double-layer avatar (body + clothing, mesh-aligned Gaussians) to a subject folder.
 
     python tools/fit.py SUBJECT --out DIR [--minutes M] [--iters N] [--resume] [--threads 1]
+                        [--garment-template NAME --garment-params k=v,...] [--set NAME=VALUE]
 
 Trains on the subject's training views for M minutes of wall clock (default 20) or N steps,
 with a progress bar and DIR/checkpoint.pt every minute and on Ctrl-C (--resume continues,
-also to extend a finished run with a larger --minutes). Then renders every held-out view and
-frame and writes DIR/metrics.json (psnr, ssim per view and mean, training time),
-DIR/heldout/VIEW_TTTT.png (render | truth | 4x error), DIR/avatar.pt and DIR/meshes.xdmf.
+also to extend a finished run with a larger --minutes). The declared poses and body shape
+are corrected (per-frame pose corrections of the tracked bones, a temporal smoothness term,
+the Anny phenotype along a linearised basis), and the clothing adapts from its template
+(--garment-template for a rough one). Then renders every held-out view and frame and writes
+DIR/metrics.json (led by the masked ActorsHQ protocol on the ring and off-ring held-out
+views; full-frame figures second; pose, shape and clothing errors against gt/ when the
+subject has it), DIR/heldout/VIEW_TTTT.png (render | truth | 4x error), DIR/avatar.pt and
+DIR/meshes.xdmf.
 """
 from __future__ import annotations
 
@@ -22,6 +28,46 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
+def parse_params(spec: str, flag: str) -> dict:
+    """{name: float} from "a=1,b=2"; PicaError naming ``flag`` otherwise."""
+    from pica_ti.errors import PicaError
+
+    out = {}
+    for part in [p.strip() for p in spec.split(",") if p.strip()]:
+        k, eq, v = part.partition("=")
+        try:
+            if not eq or not k.strip():
+                raise ValueError
+            out[k.strip()] = float(v)
+        except ValueError:
+            raise PicaError(f"{flag}: expected name=number pairs separated by commas, got {part!r}") from None
+    return out
+
+
+def set_config(cfg, items) -> None:
+    """Apply --set NAME=VALUE overrides to the FitConfig ``cfg`` (numeric fields only)."""
+    import dataclasses
+
+    from pica_ti.errors import PicaError
+
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    for item in items:
+        k, eq, v = item.partition("=")
+        k = k.strip()
+        cur = getattr(cfg, k, None) if k in fields else None
+        if not eq or k not in fields or isinstance(cur, (dict, str)) or (cur is None and k != "iters"):
+            names = ", ".join(n for n, f in fields.items() if isinstance(getattr(cfg, n), (int, float))
+                              and not isinstance(getattr(cfg, n), bool))
+            raise PicaError(f"--set {item!r}: expected NAME=NUMBER with NAME one of {names}")
+        try:
+            x = float(v)
+        except ValueError:
+            raise PicaError(f"--set {item!r}: {v!r} is not a number") from None
+        if not math.isfinite(x):
+            raise PicaError(f"--set {item!r}: expected a finite number")
+        setattr(cfg, k, int(x) if isinstance(cur, int) and not isinstance(cur, bool) and x == int(x) else x)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("subject", help="subject folder (see tools/make_subject.py)")
@@ -30,6 +76,16 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, help="stop after this many steps (whichever comes first)")
     ap.add_argument("--frames", type=int, help="use only the first N frames")
     ap.add_argument("--garment-mesh", help="clothing template (OBJ/PLY, rest pose) instead of subject.json's hint")
+    ap.add_argument("--garment-template", help="a procedural clothing template (skirt, dress, tshirt, pants) to "
+                    "start from instead of subject.json's hint: a rough template")
+    ap.add_argument("--garment-params", default="", help="its parameters, e.g. length=0.54,flare=0.2 (metres; see "
+                    "docs/scenes.md)")
+    ap.add_argument("--no-shape", action="store_true", help="keep the declared body shape (no phenotype correction)")
+    ap.add_argument("--correct-bones", choices=("tracked", "all"), default="tracked",
+                    help="bones the pose correction turns: those a pose estimator gives (default) or all")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a FitConfig number (loss weight, learning rate, ...; see pica_ti/avatar/fit.py), "
+                         "e.g. --set lambda_mask=0.2; repeatable")
     ap.add_argument("--body-topology", help="Anny mesh for the body layer instead of subject.json's "
                     "(notoes_collapse3pc, notoes_collapse5pc, notoes_collapse10pc, notoes, anny)")
     ap.add_argument("--px-per-gaussian", type=float, default=3.0, help="face area in px^2 per Gaussian (default 3)")
@@ -45,7 +101,8 @@ def main(argv=None) -> int:
     import torch
 
     from pica_ti.errors import PicaError
-    from pica_ti.avatar.fit import FitConfig, evaluate, fit, write_outputs
+    from pica_ti.avatar.fit import FitConfig, clothing_chamfer, estimate_errors, evaluate, fit, start_avatar, \
+        write_outputs
     from pica_ti.avatar.subject import load_subject
     from pica_ti.io import check_out_dir, new_out_dir
 
@@ -58,12 +115,20 @@ def main(argv=None) -> int:
             raise PicaError(f"--px-per-gaussian: expected a positive area in pixels^2, got {args.px_per_gaussian}")
         if not math.isfinite(args.lambda_lpips) or args.lambda_lpips < 0:
             raise PicaError(f"--lambda-lpips: expected a finite weight >= 0, got {args.lambda_lpips}")
+        if args.garment_mesh and args.garment_template:
+            raise PicaError("--garment-mesh and --garment-template: give one clothing template, not both")
+        if args.garment_params and not args.garment_template:
+            raise PicaError("--garment-params: needs --garment-template")
+        gparams = parse_params(args.garment_params, "--garment-params")
         subject = load_subject(args.subject, frames=args.frames)
         train, hold = subject.split()
         cfg = FitConfig(minutes=args.minutes, iters=args.iters, seed=args.seed,
                         avatar={"px_per_gaussian": args.px_per_gaussian}, lpips_model=args.lpips_model,
                         lambda_lpips=args.lambda_lpips if args.lpips_model else 0.0,
-                        body_topology=args.body_topology, garment_mesh=args.garment_mesh)
+                        body_topology=args.body_topology, garment_mesh=args.garment_mesh,
+                        garment_template=args.garment_template, garment_params=gparams, fit_shape=not args.no_shape,
+                        correct_bones=args.correct_bones)
+        set_config(cfg, args.set)
         if args.eval_only:
             if not (out / "checkpoint.pt").is_file():
                 raise PicaError(f"--eval-only: {out / 'checkpoint.pt'} does not exist; fit first")
@@ -78,16 +143,36 @@ def main(argv=None) -> int:
             return 130
         load1 = os.getloadavg()
         t_eval = time.time()
-        ev_views = hold if hold else train
+        lpips_net = None
+        if args.lpips_model:
+            from pica_ti.avatar.losses import load_perceptual
+
+            lpips_net = load_perceptual(args.lpips_model)
+        off_names = set(subject.meta.get("holdout_offring") or [])
+        ring = [i for i in hold if subject.views[i] not in off_names]
+        off = [i for i in hold if subject.views[i] in off_names]
+        ev_views = ring if ring else train
         mid = subject.frames // 2
         held = evaluate(av, subject, ev_views, renders_dir=out / "heldout",
-                        render_frames=(0, mid, subject.frames - 1))
+                        render_frames=(0, mid, subject.frames - 1), lpips_net=lpips_net)
+        offev = evaluate(av, subject, off, renders_dir=out / "heldout", render_frames=(0, mid, subject.frames - 1),
+                         lpips_net=lpips_net) if off else None
         tr = evaluate(av, subject, train[:2], frames=range(0, subject.frames, max(1, subject.frames // 5)))
         gb, gc = av.num_gaussians
+
+        def masked(ev):
+            return None if ev is None else {**ev["masked"], "views": sorted(ev["per_view"])}
+
         metrics = {
+            "protocol": "ActorsHQ masked: crop to the true mask's bounding box, PSNR over mask pixels, SSIM (and "
+                        "LPIPS with --lpips-model) on the crop (docs/metrics.md); full-frame figures are secondary",
+            "masked": masked(held), "masked_offring": masked(offev),
+            "evaluated_on": ("held-out ring views" if ring else "training views (the subject holds no ring view out)"),
+            "estimates": estimate_errors(av, subject),
+            "clothing_chamfer_mm_start": clothing_chamfer(start_avatar(subject, cfg, train), subject),
             "psnr": held["psnr"], "ssim": held["ssim"], "psnr_fg": held["psnr_fg"],
-            "evaluated_on": "held-out views" if hold else "training views (the subject holds none out)",
-            "per_view": held["per_view"],
+            "offring_full_frame": None if offev is None else {k: offev[k] for k in ("psnr", "ssim", "psnr_fg")},
+            "per_view": {**held["per_view"], **(offev["per_view"] if offev else {})},
             "train_views_check": {"psnr": tr["psnr"], "ssim": tr["ssim"], "views": [subject.views[i] for i in train[:2]]},
             "train_seconds": round(log["train_seconds"], 1), "iterations": log["iterations"],
             "eval_seconds": round(time.time() - t_eval, 1), "wall_seconds_this_run": round(time.time() - wall0, 1),
@@ -104,8 +189,22 @@ def main(argv=None) -> int:
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"{args.subject}: {log['iterations']} steps in {log['train_seconds'] / 60:.1f} min; held-out "
-          f"PSNR {held['psnr']:.2f} dB, SSIM {held['ssim']:.4f} (foreground PSNR {held['psnr_fg']:.2f}) -> {out}")
+    m = held["masked"]
+    line = (f"{args.subject}: {log['iterations']} steps in {log['train_seconds'] / 60:.1f} min; held-out masked "
+            f"PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} (full frame {held['psnr']:.2f} dB)")
+    if offev is not None:
+        line += f"; off the ring {offev['masked']['psnr']:.2f} dB, SSIM {offev['masked']['ssim']:.4f}"
+    est = metrics["estimates"]
+    if est is not None:
+        p = est["pose"]
+        line += (f"; pose error {p['before']['joint_deg_mean']:.2f} -> {p['after']['joint_deg_mean']:.2f} deg")
+        if "joint_mm" in p["before"]:
+            line += f" (joints {p['before']['joint_mm']:.1f} -> {p['after']['joint_mm']:.1f} mm)"
+        if est["shape"]:
+            line += f", shape {est['shape']['before_mm']:.1f} -> {est['shape']['after_mm']:.1f} mm"
+        if est["clothing_chamfer_mm"]:
+            line += f", clothing chamfer {est['clothing_chamfer_mm']['mean']:.1f} mm"
+    print(line + f" -> {out}")
     return 0
 
 

@@ -2,12 +2,18 @@
 """Make a synthetic multi-view subject with ground truth from a scene.
 
     python tools/make_subject.py SCENE --views N [--holdout K] --size WxH --frames F --out DIR
-                                 [--test-motion run,spin] [--resume]
+                                 [--test-motion run,spin] [--holdout-cameras M]
+                                 [--pose-noise DEG] [--root-noise M] [--shape-noise X] [--resume]
 
 Simulates SCENE (body and garment), rasterizes it (triangles, solid texture, Lambertian
 light; not the Gaussian splatter) from N ring cameras into DIR in the subject folder format
 (see pica_ti/avatar/subject.py and docs/fitting.md), holds K views out for evaluation, and saves the true
-meshes and material in DIR/gt/; each --test-motion is simulated and rendered the same way into
+meshes and material in DIR/gt/. The declared poses (poses.npz) and body shape
+(subject.json) are an estimator's, with smooth errors of --pose-noise degrees per tracked
+joint, --root-noise m on the root and --shape-noise on each Anny phenotype value (defaults 3,
+0.01, 0.05; zeros declare the truth); the truth is in DIR/gt/poses.npz and gt/body.json.
+--holdout-cameras adds M evaluation cameras off the ring (20 degrees above at 0.8x the
+distance, 15 degrees below at 1.2x, alternately). Each --test-motion is simulated and rendered the same way into
 DIR/test/NAME/ (a subject folder of its own). Interrupted runs continue with --resume.
 """
 from __future__ import annotations
@@ -32,6 +38,14 @@ def main(argv=None) -> int:
                     "run,spin): also simulated and rendered into DIR/test/NAME/ with ground truth")
     ap.add_argument("--garment-hue", type=int, default=0, help="the garment's colour: 0 blue (default), 1 red, "
                     "2 green (to tell two subjects' garments apart in a try-on)")
+    ap.add_argument("--holdout-cameras", type=int, default=0, help="evaluation cameras off the ring (default 0)")
+    ap.add_argument("--pose-noise", type=float, default=3.0, help="RMS error of each tracked joint's declared "
+                    "rotation, degrees, smooth over time (default 3; 0: the true pose)")
+    ap.add_argument("--root-noise", type=float, default=0.01, help="RMS error of the declared root translation, m "
+                    "(default 0.01)")
+    ap.add_argument("--shape-noise", type=float, default=0.05, help="std of the error of each declared Anny "
+                    "phenotype value (default 0.05)")
+    ap.add_argument("--noise-seed", type=int, default=0, help="seed of the estimate's errors (default 0)")
     ap.add_argument("--resume", action="store_true", help="continue an interrupted run in DIR")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1: the CPU is shared)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -49,12 +63,19 @@ def main(argv=None) -> int:
     try:
         if not 1 <= args.supersample <= 8:
             raise PicaError(f"--supersample: expected 1..8, got {args.supersample}")
+        import math
+
+        for flag, x, hi in (("--pose-noise", args.pose_noise, 30.0), ("--root-noise", args.root_noise, 0.5),
+                            ("--shape-noise", args.shape_noise, 0.5)):
+            if not math.isfinite(x) or not 0 <= x <= hi:
+                raise PicaError(f"{flag}: expected a number in [0, {hi}], got {x}")
         check_out_dir(args.out)
         scene = load_scene(args.scene)
         meta = make_subject(scene, args.out, args.views, args.holdout, parse_size(args.size), args.frames,
                             args.supersample, resume=args.resume, progress=not args.quiet,
                             test_motions=[m.strip() for m in args.test_motion.split(",") if m.strip()],
-                            garment_hue=args.garment_hue)
+                            garment_hue=args.garment_hue, pose_noise=args.pose_noise, root_noise=args.root_noise,
+                            shape_noise=args.shape_noise, noise_seed=args.noise_seed, offring=args.holdout_cameras)
     except KeyboardInterrupt:
         print(f"interrupted: frames written so far are kept in {args.out}; run again with --resume", file=sys.stderr)
         return 130

@@ -75,7 +75,7 @@ def avatar_layers(av: Avatar, start: str = "reconstruction", start_frame: int = 
         raise PicaError(f"start frame {start_frame}: the avatar was fitted on frames 0..{av.frames - 1}")
     d = lambda a: a.detach().double().numpy().copy()  # noqa: E731
     cloth_start = av.canonical(start_frame)[1] if start == "reconstruction" else av.cloth_rest + av.cloth_offset
-    return AvatarLayers(d(av.body_rest + av.body_offset), av.body_faces.numpy().copy(), d(av.body_weights),
+    return AvatarLayers(d(av.rest_shape()[0] + av.body_offset), av.body_faces.numpy().copy(), d(av.body_weights),
                         d(av.cloth_rest + av.cloth_offset), d(cloth_start), av.cloth_faces.numpy().copy(),
                         d(av.cloth_weights()), np.asarray(av.cloth_pinned, np.int64).copy())
 
@@ -121,7 +121,7 @@ def body_frames(layers: AvatarLayers, av: Avatar, motion: Motion, n: int) -> tup
     rot = torch.from_numpy(np.ascontiguousarray(motion.rotvec[:n])).double()
     tr = torch.from_numpy(np.ascontiguousarray(motion.root_translation[:n])).double()
     with torch.no_grad():
-        G = av.body.transforms(rot, tr)
+        G = av.body_transforms(rot, tr)
         X = linear_blend_skinning(torch.from_numpy(layers.body_rest), torch.from_numpy(layers.body_weights), G)
     return G, X.numpy()
 

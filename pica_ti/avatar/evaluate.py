@@ -72,8 +72,15 @@ def surface_error_mm(x: np.ndarray, faces: np.ndarray, x_gt: np.ndarray, faces_g
     the two one-sided mean point-to-surface distances."""
     if x.shape == x_gt.shape and np.array_equal(faces, faces_gt):
         return 1e3 * float(np.linalg.norm(x - x_gt, axis=1).mean())
-    a = np.abs(TriangleMeshQuery(x_gt, faces_gt).signed_distance(x)[0]).mean()
-    b = np.abs(TriangleMeshQuery(x, faces).signed_distance(x_gt)[0]).mean()
+    return chamfer_mm(x, faces, x_gt, faces_gt)
+
+
+def chamfer_mm(x: np.ndarray, faces: np.ndarray, x_gt: np.ndarray, faces_gt: np.ndarray) -> float:
+    """Two-sided chamfer distance in mm between meshes (x (N,3) m, faces) and (x_gt, faces_gt):
+    the mean of the two one-sided mean vertex-to-surface distances (each vertex to the
+    nearest point of the other surface, not only its vertices)."""
+    a = np.abs(TriangleMeshQuery(x_gt, faces_gt).signed_distance(np.asarray(x, np.float64))[0]).mean()
+    b = np.abs(TriangleMeshQuery(x, faces).signed_distance(np.asarray(x_gt, np.float64))[0]).mean()
     return 1e3 * float(0.5 * (a + b))
 
 
@@ -106,7 +113,7 @@ def load_test_motion(subject_root, name: str, frames: int | None = None):
 def nearest_training_frames(av, motion: Motion, n: int) -> np.ndarray:
     """(n,) index of the training frame whose fitted pose is nearest each motion frame's
     (Euclidean over the joint rotation vectors, the root bone left out)."""
-    train = (av.rotvec0 + av.pose_delta).detach().double().numpy()[:, 1:].reshape(av.frames, -1)
+    train = av.corrected_poses()[0].detach().double().numpy()[:, 1:].reshape(av.frames, -1)
     test = np.asarray(motion.rotvec[:n], np.float64)[:, 1:].reshape(n, -1)
     d = ((test[:, None, :] - train[None]) ** 2).sum(-1)
     return d.argmin(1)

@@ -57,11 +57,42 @@ def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, n
                         "template or body topology, so --trajectory truth cannot be used")
     if first + frames > len(cloth):
         raise PicaError(f"{f}: has {len(cloth)} frames, {first + frames} were asked for")
-    sub = run.subject(first + frames)
+    rv, tr = true_poses(run)
     with torch.no_grad():
-        G = av.body.transforms(torch.as_tensor(sub.rotvec[first:]).double(),
-                               torch.as_tensor(sub.root_translation[first:]).double())
+        G = true_body(run, av).transforms(torch.as_tensor(rv[first:first + frames]).double(),
+                                          torch.as_tensor(tr[first:first + frames]).double())
     return cloth[first:first + frames], body[first:first + frames], G
+
+
+def load_truth_phenotype(run) -> dict:
+    """gt/body.json's phenotype of the run's synthetic subject."""
+    from pica_ti.avatar.synth import load_truth
+
+    return load_truth(run.subject_root)["phenotype"]
+
+
+def true_poses(run) -> tuple[np.ndarray, np.ndarray]:
+    """The synthetic subject's true poses (T,J,3) rad and roots (T,3) m: gt/poses.npz, or the
+    declared poses of a subject made before estimates (which declared the truth)."""
+    from pica_ti.avatar.synth import load_truth
+
+    truth = load_truth(run.subject_root)
+    if truth is not None:
+        return truth["rotvec"], truth["root_translation"]
+    sub = run.subject()
+    return sub.rotvec, sub.root_translation
+
+
+def true_body(run, av):
+    """The synthetic subject's true body (BodyModel, gt/body.json's phenotype), or the avatar's
+    rig for a subject made before estimates."""
+    from pica_ti.avatar.synth import load_truth
+    from pica_ti.body.rig import load_anny
+
+    truth = load_truth(run.subject_root)
+    if truth is None or truth.get("phenotype") is None:
+        return av.body
+    return load_anny(truth["phenotype"], truth.get("topology") or "notoes_collapse10pc")
 
 
 def fit_run_material(run, density: float | None = None, iters: int = 8, frames: int | None = None,
@@ -99,7 +130,11 @@ def fit_run_material(run, density: float | None = None, iters: int = 8, frames: 
     else:  # the true garment: the subject's template, its own weights and pins
         from pica_ti.avatar.model import template_garment
 
-        g = template_garment(run.subject_meta(), av.body, run.subject_root / "subject.json")
+        meta = dict(run.subject_meta())
+        tb = true_body(run, av)
+        if tb is not av.body:  # the true garment was made on the true body, not the estimate
+            meta["body"] = {**(meta.get("body") or {}), "phenotype": load_truth_phenotype(run)}
+        g = template_garment(meta, tb, run.subject_root / "subject.json")
         g.material = start
         model = ClothModel.from_garment(g)
     if model.pinned.all():

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pica_ti.body.rig import BodyModel, linear_blend_skinning, load_anny
+from pica_ti.body.rig import BodyModel, forward_kinematics, linear_blend_skinning, load_anny, rotvec_to_matrix
 from pica_ti.errors import PicaError
 from pica_ti.splat.gaussians import K_MAX, MeshGaussians, gaussians_per_face, mesh_gaussians
 from pica_ti.avatar.colour import ColourMLP
@@ -76,6 +76,20 @@ class Avatar(nn.Module):
         self.cloth_offset = nn.Parameter(torch.zeros(Nc, 3))
         self.pose_delta = nn.Parameter(torch.zeros(T, J, 3))
         self.root_delta = nn.Parameter(torch.zeros(T, 3))
+        # a smooth part of the pose correction, K temporal cosine components shared by all
+        # frames (K = 0 until set_pose_basis): every step's gradient reaches every frame
+        self.register_buffer("pose_basis", torch.zeros(T, 0))
+        #: (J,) 1 for the bones the pose correction may turn, 0 for those it leaves as given
+        self.register_buffer("pose_mask", torch.ones(J))
+        self.pose_coef = nn.Parameter(torch.zeros(0, J, 3))
+        self.root_coef = nn.Parameter(torch.zeros(0, 3))
+        #: the body-shape correction: phenotype steps (K,) along a linearised Anny
+        #: (pica_ti.body.shape); K = 0 (no correction) until set_shape_basis
+        self.shape_keys: list[str] = []
+        self.register_buffer("shape_dv", torch.zeros(0, self.body_rest.shape[0], 3))
+        self.register_buffer("shape_dh", torch.zeros(0, J, 3))
+        self.register_buffer("bone_heads", body.bone_heads.to(f32).clone())
+        self.shape_delta = nn.Parameter(torch.zeros(0))
         self.deform_body = DeformMLP(T, cfg.deform_embed, cfg.deform_width)
         self.deform_cloth = DeformMLP(T, cfg.deform_embed, cfg.deform_width)
         G = self.layout_b.count + self.layout_c.count
@@ -94,20 +108,107 @@ class Avatar(nn.Module):
         """(body, clothing) Gaussian counts."""
         return self.layout_b.count, self.layout_c.count
 
+    # ------------------------------------------------------------------ pose correction
+    def set_pose_basis(self, components: int) -> None:
+        """Add a smooth pose correction: ``components`` DCT-II cosines over the frames
+        (orthonormal, (T,K)), with coefficients (K,J,3) rad and (K,3) m starting at zero."""
+        T = self.frames
+        K = max(0, min(int(components), T))
+        t = torch.arange(T, dtype=torch.float64)[:, None] + 0.5
+        k = torch.arange(K, dtype=torch.float64)[None]
+        B = torch.cos(torch.pi * t * k / T) * (2.0 / T) ** 0.5
+        if K:
+            B[:, 0] /= 2 ** 0.5
+        self.pose_basis = B.float()
+        self.pose_coef = nn.Parameter(torch.zeros(K, self.pose_delta.shape[1], 3))
+        self.root_coef = nn.Parameter(torch.zeros(K, 3))
+
+    def set_corrected_bones(self, names) -> None:
+        """Let the pose correction turn only the bones ``names`` (the ones a pose estimator
+        estimates; the others keep the given pose): the correction of a bone chain is
+        otherwise redundant, and the fit turns bones the estimate got right."""
+        have = list(self.body.bone_names)
+        m = torch.zeros(len(have))
+        for n in names:
+            if n not in have:
+                raise PicaError(f"corrected bones: the rig has no bone {n!r}")
+            m[have.index(n)] = 1.0
+        self.pose_mask = m
+
+    def pose_correction(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fitted corrections of every frame's pose (T,J,3) rad and root (T,3) m."""
+        dp, dr = self.pose_delta, self.root_delta
+        if self.pose_coef.shape[0]:
+            dp = dp + torch.einsum("tk,kjc->tjc", self.pose_basis, self.pose_coef)
+            dr = dr + self.pose_basis @ self.root_coef
+        return dp * self.pose_mask[:, None], dr
+
+    def corrected_poses(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every frame's corrected pose (T,J,3) rad and root translation (T,3) m."""
+        dp, dr = self.pose_correction()
+        return self.rotvec0 + dp, self.root0 + dr
+
+    # ------------------------------------------------------------------ shape
+    def set_shape_basis(self, keys, dv, dh) -> None:
+        """Let the fit correct the body shape along phenotype ``keys`` (K,): dv (K,V,3) and
+        dh (K,J,3) m per unit are the rest vertices' and bone heads' derivatives
+        (pica_ti.body.shape.PhenotypeBasis). The correction starts at zero."""
+        dv, dh = torch.as_tensor(dv, dtype=torch.float32), torch.as_tensor(dh, dtype=torch.float32)
+        K = len(keys)
+        if dv.shape != (K,) + tuple(self.body_rest.shape) or dh.shape != (K,) + tuple(self.bone_heads.shape):
+            raise PicaError(f"shape basis: expected dv {(K,) + tuple(self.body_rest.shape)} and dh "
+                            f"{(K,) + tuple(self.bone_heads.shape)}, got {tuple(dv.shape)} and {tuple(dh.shape)}")
+        self.shape_keys = list(keys)
+        self.shape_dv = dv.clone()
+        self.shape_dh = dh.clone()
+        self.shape_delta = nn.Parameter(torch.zeros(K))
+
+    def rest_shape(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The shape-corrected rest body (V,3) and bone heads (J,3), m (no per-vertex offsets)."""
+        if self.shape_delta.numel() == 0:
+            return self.body_rest, self.bone_heads
+        d = self.shape_delta
+        return (self.body_rest + torch.einsum("k,kvc->vc", d, self.shape_dv),
+                self.bone_heads + torch.einsum("k,kjc->jc", d, self.shape_dh))
+
+    def fitted_phenotype(self) -> dict:
+        """The Anny phenotype {key: value} of the corrected shape (the estimate when the fit
+        corrected none): values outside [0, 1] are clipped."""
+        ph = dict(self.phenotype)
+        for k, x in zip(self.shape_keys, self.shape_delta.detach().tolist()):
+            ph[k] = float(min(1.0, max(0.0, ph.get(k, 0.5) + x)))
+        return ph
+
     # ------------------------------------------------------------------ geometry
     def canonical(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Canonical body (V,3) and clothing (Nc,3) vertices at frame t, m (Eq. 7's p + dp)."""
-        b = self.body_rest + self.body_offset
+        b = self.rest_shape()[0] + self.body_offset
         c = self.cloth_rest + self.cloth_offset
         return b + self.deform_body(b, t), c + self.deform_cloth(c, t)
 
     def pose(self, t: int) -> torch.Tensor:
         """Corrected pose rotvecs (J,3) rad of frame t."""
-        return self.rotvec0[t] + self.pose_delta[t]
+        d = self.pose_delta[t]
+        if self.pose_coef.shape[0]:
+            d = d + torch.einsum("k,kjc->jc", self.pose_basis[t], self.pose_coef)
+        return self.rotvec0[t] + d * self.pose_mask[:, None]
+
+    def root(self, t: int) -> torch.Tensor:
+        """Corrected root translation (3,) m of frame t."""
+        r = self.root0[t] + self.root_delta[t]
+        if self.root_coef.shape[0]:
+            r = r + self.pose_basis[t] @ self.root_coef
+        return r
+
+    def body_transforms(self, rotvec: torch.Tensor, root_translation: torch.Tensor) -> torch.Tensor:
+        """Skinning transforms (T,J,4,4) of poses rotvec (T,J,3) rad and root_translation
+        (T,3) m on this avatar's shape-corrected skeleton (in the dtype of rotvec)."""
+        heads = self.rest_shape()[1].to(rotvec.dtype)
+        return forward_kinematics(rotvec_to_matrix(rotvec), heads, self.body.parents, root_translation)
 
     def transforms(self, t: int) -> torch.Tensor:
-        """Bone transforms (J,4,4) of frame t (corrected pose)."""
-        return self.body.transforms(self.pose(t)[None], (self.root0[t] + self.root_delta[t])[None])[0]
+        """Bone transforms (J,4,4) of frame t (corrected pose and shape)."""
+        return self.body_transforms(self.pose(t)[None], self.root(t)[None])[0]
 
     def cloth_weights(self) -> torch.Tensor:
         """Current clothing LBS weights (Nc,J), rows sum to 1."""
@@ -178,7 +279,7 @@ class Avatar(nn.Module):
         """What :func:`avatar_from_checkpoint` needs besides the state dict."""
         return {"config": asdict(self.cfg), "body_source": self.body.source, "phenotype": self.phenotype, "frames": self.frames,
                 "k_body": self.k_body.numpy(), "k_cloth": self.k_cloth.numpy(),
-                "cloth_pinned": np.asarray(self.cloth_pinned, np.int64)}
+                "cloth_pinned": np.asarray(self.cloth_pinned, np.int64), "shape_keys": list(self.shape_keys)}
 
 
 def concat_gaussians(parts: list[dict]) -> dict:
@@ -187,13 +288,15 @@ def concat_gaussians(parts: list[dict]) -> dict:
 
 
 def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, train_views=None,
-                 topology: str | None = None) -> Avatar:
+                 topology: str | None = None, fit_shape: bool = False, garment_template=None) -> Avatar:
     """An avatar for a loaded :class:`pica_ti.avatar.subject.Subject`: Anny with the subject's body
     description (``topology`` overrides its mesh resolution), the clothing layer from
-    ``garment_mesh`` (OBJ/PLY in the rest pose) or the garment template named in
-    subject.json, Gaussians per face from the frame-0 pose at the training cameras
-    (``train_views`` indices; default the subject's split)."""
-    from pica_ti.cloth.garment import load_garment_mesh
+    ``garment_mesh`` (OBJ/PLY in the rest pose), or ``garment_template`` = (name, params) of
+    a procedural template, or the garment template named in subject.json; Gaussians per face
+    from the frame-0 pose at the training cameras (``train_views`` indices; default the
+    subject's split). ``fit_shape``: give the avatar a phenotype correction along a
+    linearised Anny (pica_ti.body.shape) that the fit can move."""
+    from pica_ti.cloth.garment import load_garment_mesh, make_template
 
     cfg = cfg or AvatarConfig()
     bd = subject.meta.get("body") or {}
@@ -202,8 +305,14 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
     if list(body.bone_names) != list(subject.bone_names):
         raise PicaError(f"{subject.root / 'poses.npz'}: bone_names do not match the Anny rig "
                         f"({len(subject.bone_names)} names against {body.num_bones})")
-    g = load_garment_mesh(garment_mesh, body, "top") if garment_mesh is not None else \
-        template_garment(subject.meta, body, subject.root / "subject.json")
+    if garment_mesh is not None:
+        g = load_garment_mesh(garment_mesh, body, "top")
+    elif garment_template is not None:
+        g = make_template(garment_template[0], body, garment_template[1] or {},
+                          name=(subject.meta.get("garment") or {}).get("name") or garment_template[0],
+                          phenotype=bd.get("phenotype") or {}, where="--garment-template")
+    else:
+        g = template_garment(subject.meta, body, subject.root / "subject.json")
     train = train_views if train_views is not None else subject.split()[0]
     cams = [subject.cameras[i] for i in train]
     with torch.no_grad():
@@ -218,6 +327,12 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
                 kb, kc, cfg)
     av.phenotype = dict(bd.get("phenotype") or {})
     av.cloth_pinned = np.asarray(g.pinned, np.int64)
+    if fit_shape and str(body.source).startswith("anny"):
+        from pica_ti.body.shape import phenotype_basis
+
+        basis = phenotype_basis(av.phenotype, topology or bd.get("topology", "notoes_collapse10pc"), where=where)
+        av.phenotype = dict(basis.base)
+        av.set_shape_basis(basis.keys, basis.dv, basis.dh)
     return av
 
 
@@ -233,6 +348,11 @@ def template_garment(meta: dict, body: BodyModel, where):
                          phenotype=(meta.get("body") or {}).get("phenotype") or {}, where=f"{where}: garment")
 
 
+#: state entries older avatar.pt files lack (they load with the fresh avatar's)
+LATER_STATE = ("bone_heads", "shape_dv", "shape_dh", "shape_delta", "pose_basis", "pose_coef", "root_coef",
+               "pose_mask")
+
+
 def avatar_from_checkpoint(path) -> Avatar:
     """Rebuild an avatar saved by tools/fit.py (DIR/avatar.pt)."""
     ck = torch.load(path, map_location="cpu", weights_only=False)
@@ -246,6 +366,13 @@ def avatar_from_checkpoint(path) -> Avatar:
     J = body.num_bones
     av = Avatar(body, st["cloth_rest"].numpy(), st["cloth_faces"].numpy(), np.full((st["cloth_rest"].shape[0], J), 1.0 / J),
                 st["rotvec0"].numpy(), st["root0"].numpy(), a["k_body"], a["k_cloth"], AvatarConfig(**a["config"]))
+    if st.get("shape_dv") is not None and st["shape_dv"].shape[0] > 0:
+        av.set_shape_basis(a.get("shape_keys") or [f"k{i}" for i in range(st["shape_dv"].shape[0])],
+                           st["shape_dv"], st["shape_dh"])
+    if st.get("pose_basis") is not None and st["pose_basis"].shape[1] > 0:
+        av.set_pose_basis(st["pose_basis"].shape[1])
+    # checkpoints saved before the shape and smooth pose corrections: those start at none
+    st = {**{k: x.detach() for k, x in av.state_dict().items() if k in LATER_STATE}, **st}
     av.load_state_dict(st)
     av.phenotype = dict(a.get("phenotype") or {})
     av.cloth_pinned = np.asarray(a.get("cloth_pinned", np.zeros(0, np.int64)), np.int64)

@@ -134,7 +134,7 @@ def try_on(av_a: Avatar, av_b: Avatar, material=None, where_a: str = "avatar A",
     check_same_rig(av_a, av_b, where_a, where_b)
     La, Lb = avatar_layers(av_a, "rest"), avatar_layers(av_b, "rest")
     cloth, carried = carry_garment(Lb.cloth_rest, Lb.body_rest, Lb.body_faces, La.body_rest, La.body_faces)
-    heads = av_a.body.bone_heads.double().numpy()
+    heads = av_a.rest_shape()[1].double().numpy()
     placed, rep = place_on_body(cloth, Lb.cloth_faces, La.body_rest, La.body_faces, heads,
                                 av_a.body.parents.numpy(), MIN_CLEARANCE, material,
                                 where=f"{where_b}'s clothing on {where_a}'s body")
@@ -178,7 +178,7 @@ def try_on_mesh(av_a: Avatar, path, colour, cams, material=None, units="m", up: 
     La = avatar_layers(av_a, "rest")
     v, f, rep = read_mesh(path, units=units, up=up, where=where)
     v = unpose_garment(v, av_a.body, pose, where)
-    placed, prep = place_on_body(v, f, La.body_rest, La.body_faces, av_a.body.bone_heads.double().numpy(),
+    placed, prep = place_on_body(v, f, La.body_rest, La.body_faces, av_a.rest_shape()[1].double().numpy(),
                                  av_a.body.parents.numpy(), MIN_CLEARANCE, material, where=where)
     if isinstance(pins, str):
         if pins not in PIN_MODES:

@@ -94,11 +94,19 @@ def test_fit_refuses_bad_numbers_and_leaves_no_folder(flag, value, tmp_path, tin
     (["--garment-template", "cape"], ["cape"]),
     (["--garment-template", "skirt", "--garment-mesh", "x.obj"], ["--garment-mesh and --garment-template"]),
 ])
-def test_fit_refuses_bad_overrides_and_templates_naming_them(args, words, tmp_path, tiny_subject):
+def test_fit_refuses_bad_overrides_and_templates_naming_them(args, words, tmp_path, tiny_subject, capsys):
     """--set, --garment-template and --garment-params: a malformed or unknown name is one line
-    naming the flag and the offending text, and no folder is left."""
+    naming the flag and the offending text, and no folder is left (in-process: main())."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("fit_tool", ROOT / "tools" / "fit.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
     out = tmp_path / "fit"
-    refused(tool("fit", tiny_subject, "--out", out, "--iters", "1", *args), *words)
+    rc = mod.main([str(tiny_subject), "--out", str(out), "--iters", "1", "--quiet", *args])
+    err = capsys.readouterr().err
+    r = subprocess.CompletedProcess([], rc, "", err)
+    refused(r, *words)
     assert not out.exists()
 
 

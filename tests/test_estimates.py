@@ -197,12 +197,13 @@ def test_chamfer_of_a_shifted_sheet_is_the_shift():
 
 def test_the_fit_removes_joint_position_error(tmp_path):
     """A 4-view 64x64 subject (the person about 25 px tall) whose declared pose is 15 degrees
-    off per tracked joint (shape true): 300 steps of the fit bring the tracked joints'
+    off per tracked joint (shape true): 200 steps of the fit bring the tracked joints'
     position error on the true body below 75% of the estimate's, and the skinned vertices'
-    below 70%. With the pose correction's learning rate at zero (the ablation) both stay the
-    estimate's, so the bounds fail. Measured here: joints 142.3 -> 89.5 mm, vertices
-    200.6 -> 112.2 mm; the per-joint angle error stays at 15.0 degrees (a chain of bones
-    reaches the same joints with other angles, and a bone's twist is barely visible)."""
+    below 70%. With the pose correction's learning rate at zero (the ablation, a few steps
+    suffice) both stay the estimate's, so the bounds fail. Measured here: joints 142.3 ->
+    90.4 mm, vertices 200.6 -> 113.8 mm; the per-joint angle error stays at 14.8 degrees (a
+    chain of bones reaches the same joints with other angles, and a bone's twist is barely
+    visible)."""
     from pica_ti.avatar.fit import FitConfig, estimate_errors, fit
     from pica_ti.avatar.subject import load_subject
     from pica_ti.avatar.synth import make_subject
@@ -214,9 +215,10 @@ def test_the_fit_removes_joint_position_error(tmp_path):
                  root_noise=0.0, shape_noise=0.0)
     s = load_subject(out)
     reps = {}
-    for name, lr in (("fit", 3e-3), ("ablation", 0.0)):
+    for name, lr, iters in (("fit", 3e-3, 200), ("ablation", 0.0, 5)):
         torch.manual_seed(0)
-        av, _ = fit(s, tmp_path / name, FitConfig(iters=300, minutes=1e4, lr_pose=lr, fit_shape=False), progress=False)
+        av, _ = fit(s, tmp_path / name, FitConfig(iters=iters, minutes=1e4, lr_pose=lr, fit_shape=False),
+                    progress=False)
         reps[name] = estimate_errors(av, s)["pose"]
     b = reps["fit"]["before"]
     assert b["joint_mm"] > 100.0

@@ -84,8 +84,8 @@ from tqdm import tqdm
 
 from pica_ti.cameras import Camera
 from pica_ti.errors import PicaError
-from pica_ti.avatar.subject import (BG_BAD_FRACTION, FORMAT, VERSION, SubjectError, _camera, _declares_labels,
-                                    _read_json, _read_png, background_mismatch, camera_to_json, frame_name,
+from pica_ti.avatar.subject import (BG_BAD_FRACTION, FORMAT, VERSION, SubjectError, camera_from_json, declares_labels,
+                                    read_json, read_png, background_mismatch, camera_to_json, frame_name,
                                     load_cameras)
 
 CALIBRATION_COLUMNS = ("name", "w", "h", "rx", "ry", "rz", "tx", "ty", "tz", "fx", "fy", "px", "py")
@@ -379,7 +379,7 @@ def read_cameras_json(path, integer_centres: bool = False) -> dict[str, Camera]:
     cx, cy (a K whose pixel centres are at integers, as OpenCV's calibration gives)."""
     path = Path(path)
     try:
-        d = _read_json(path)
+        d = read_json(path)
     except SubjectError as e:
         raise CaptureError(str(e)) from None
     if not d:
@@ -404,7 +404,7 @@ def read_cameras_json(path, integer_centres: bool = False) -> dict[str, Camera]:
                     raise CaptureError(f"{where}.{k}: distortion {dist.tolist()} is not zero; pica_ti cameras are "
                                        "pinholes: undistort the images first (cv2.undistort) and give zero distortion")
         try:
-            cam = _camera({k: c[k] for k in CAMERA_KEYS if k in c}, where)
+            cam = camera_from_json({k: c[k] for k in CAMERA_KEYS if k in c}, where)
         except SubjectError as e:
             raise CaptureError(str(e)) from None
         if integer_centres:
@@ -752,12 +752,12 @@ def export_actorshq(subject_dir, out, progress: bool = False) -> Path:
     from pica_ti.io import atomic_write_bytes, check_out_dir, staged_out_dir, write_png
 
     root = Path(subject_dir)
-    meta = _read_json(root / "subject.json")
+    meta = read_json(root / "subject.json")
     names, cams = load_cameras(root)
     T = meta.get("frames")
     if isinstance(T, bool) or not isinstance(T, int) or T < 1:
         raise SubjectError(f"{root / 'subject.json'}: field 'frames' must be a positive integer, got {T!r}")
-    with_labels = _declares_labels(root, meta)
+    with_labels = declares_labels(root, meta)
     out = check_out_dir(out)
     with staged_out_dir(out) as tmp:
         write_calibration(tmp / "calibration.csv", names, cams)
@@ -770,7 +770,7 @@ def export_actorshq(subject_dir, out, progress: bool = False) -> Path:
         for t in tqdm(range(T), desc="export", unit="frame", disable=not progress):
             for v, c in zip(names, cams):
                 for kind, folder, word, ch in kinds:
-                    a = _read_png(root / kind / v / frame_name(t), ch, (c.width, c.height), f"view {v!r}, frame {t}")
+                    a = read_png(root / kind / v / frame_name(t), ch, (c.width, c.height), f"view {v!r}, frame {t}")
                     write_png(tmp / folder / v / f"{v}_{word}{t:06d}.png", a)
         if (root / "poses.npz").is_file():
             atomic_write_bytes(tmp / "poses.npz", (root / "poses.npz").read_bytes())

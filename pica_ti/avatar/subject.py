@@ -94,7 +94,8 @@ def camera_to_json(cam: Camera) -> dict:
 
 
 # ----------------------------------------------------------------------------- loading
-def _read_json(path: Path) -> dict:
+def read_json(path: Path) -> dict:
+    """The JSON object in ``path``; SubjectError naming it when missing, malformed or not an object."""
     if not path.is_file():
         raise SubjectError(f"{path}: missing (every subject folder needs it)")
     try:
@@ -106,7 +107,8 @@ def _read_json(path: Path) -> dict:
     return d
 
 
-def _camera(d, where: str) -> Camera:
+def camera_from_json(d, where: str) -> Camera:
+    """A validated Camera from a cameras.json entry {K, R, t, width, height}; SubjectError naming ``where``."""
     if not isinstance(d, dict):
         raise SubjectError(f"{where}: expected an object with K, R, t, width, height")
     for k in ("K", "R", "t", "width", "height"):
@@ -124,7 +126,9 @@ def _camera(d, where: str) -> Camera:
     return cam
 
 
-def _read_png(path: Path, channels: int, size: tuple[int, int], where: str) -> np.ndarray:
+def read_png(path: Path, channels: int, size: tuple[int, int], where: str) -> np.ndarray:
+    """An 8-bit image (H,W) grey for ``channels`` 1, else (H,W,3) RGB, of ``size`` = (W, H) px;
+    SubjectError naming the file and ``where`` otherwise."""
     import cv2
 
     if not path.is_file():
@@ -151,20 +155,20 @@ def load_cameras(path, views: list[str] | None = None) -> tuple[list[str], list[
     subject.json order), validated; no image is read."""
     root = Path(path)
     mf = root / "subject.json"
-    meta = _read_json(mf)
+    meta = read_json(mf)
     all_views = meta.get("views")
     if not isinstance(all_views, list) or not all_views:
         raise SubjectError(f"{mf}: field 'views' must be a non-empty list of view names")
     sel = list(all_views) if views is None else list(views)
     cf = root / "cameras.json"
-    cams_d = _read_json(cf)
+    cams_d = read_json(cf)
     cams = []
     for v in sel:
         if v not in all_views:
             raise SubjectError(f"{mf}: no view named {v!r} (views: {', '.join(all_views)})")
         if v not in cams_d:
             raise SubjectError(f"{cf}: view {v!r} is listed in subject.json but has no camera")
-        cams.append(_camera(cams_d[v], f"{cf}: {v}"))
+        cams.append(camera_from_json(cams_d[v], f"{cf}: {v}"))
     return sel, cams
 
 
@@ -176,7 +180,7 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
     root = Path(path)
     if not root.is_dir():
         raise SubjectError(f"{root}: not a folder")
-    meta = _read_json(root / "subject.json")
+    meta = read_json(root / "subject.json")
     mf = root / "subject.json"
     if meta.get("format") != FORMAT:
         raise SubjectError(f"{mf}: field 'format' must be {FORMAT!r}, got {meta.get('format')!r}")
@@ -201,7 +205,7 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
                            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 <= x <= 1
                                       for x in bg)):
         raise SubjectError(f"{mf}: field 'background' must be [r, g, b] in [0, 1], null or absent, got {bg!r}")
-    has_labels = _declares_labels(root, meta)
+    has_labels = declares_labels(root, meta)
     if frames is not None:
         if not 1 <= frames <= T:
             raise SubjectError(f"{root}: asked for {frames} frames, the subject has {T}")
@@ -225,15 +229,15 @@ def load_subject(path, views: list[str] | None = None, frames: int | None = None
                 raise SubjectError(f"{d}: missing folder for view {v!r} ({kind})")
         for t in range(T):
             where = f"view {v!r}, frame {t}"
-            images[i, t] = _read_png(root / "images" / v / frame_name(t), 3, (W, H), where)
-            masks[i, t] = _read_png(root / "masks" / v / frame_name(t), 1, (W, H), where)
+            images[i, t] = read_png(root / "images" / v / frame_name(t), 3, (W, H), where)
+            masks[i, t] = read_png(root / "masks" / v / frame_name(t), 1, (W, H), where)
             if labels is not None:
-                labels[i, t] = _read_png(root / "labels" / v / frame_name(t), 1, (W, H), where)
+                labels[i, t] = read_png(root / "labels" / v / frame_name(t), 1, (W, H), where)
             _check_consistent(root, v, t, images[i, t], masks[i, t], None if labels is None else labels[i, t], bg)
     return Subject(root, sel, cams, images, masks, labels, rotvec[:T], root_tr[:T], bones, meta)
 
 
-def _declares_labels(root: Path, meta: dict) -> bool:
+def declares_labels(root: Path, meta: dict) -> bool:
     """Whether the subject has clothing labels: subject.json's 'labels' (true/false) when
     given, else whether a labels/ folder exists."""
     mf, ld = root / "subject.json", root / "labels"

@@ -25,6 +25,7 @@ from pica_ti.errors import PicaError
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.raster import ShadedMesh, shade_meshes
 from pica_ti.avatar.subject import FORMAT, VERSION, camera_to_json, frame_name
+from pica_ti.interrupt import StepBoundaries
 from pica_ti.io import atomic_path, write_png
 
 BACKGROUND = (0.0, 0.0, 0.0)
@@ -136,6 +137,21 @@ def material_record(garments) -> dict:
                       "friction": "-"}}
 
 
+def _render_frame(out: Path, t: int, names, cams, body_x, bf, rest_b, garments, cloth_x, garment_hue: int,
+                  supersample: int) -> None:
+    """Rasterize frame t from every camera and write its image, mask and label PNGs."""
+    ms = [ShadedMesh(body_x[t], bf, rest_b, 0, 0)]
+    for k, g in enumerate(garments):
+        ms.append(ShadedMesh(cloth_x[g.name][t], g.faces, g.rest_vertices, k + 1 + garment_hue, 1))
+    for n, cam in zip(names, cams):
+        rgb, mask, label = shade_meshes(ms, cam, supersample, BACKGROUND)
+        # labels stored no larger than the mask so that 8-bit rounding keeps label <= mask
+        label = np.minimum(label, mask)
+        write_png(out / "images" / n / frame_name(t), rgb)
+        write_png(out / "masks" / n / frame_name(t), mask)
+        write_png(out / "labels" / n / frame_name(t), label)
+
+
 def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], frames: int,
                  supersample: int = 2, resume: bool = False, progress: bool = True,
                  test_motions=(), garment_hue: int = 0, pose_noise: float = 3.0, root_noise: float = 0.01,
@@ -232,17 +248,12 @@ def make_subject(scene, out, views: int, holdout: int, size: tuple[int, int], fr
             if not all((out / k / n / frame_name(t)).is_file() for k in ("images", "masks", "labels") for n in names)]
     bf = body.faces.numpy()
     rest_b = body.rest_vertices.numpy()
-    for t in tqdm(todo, desc="rasterize", unit="frame", disable=not progress):
-        ms = [ShadedMesh(body_x[t], bf, rest_b, 0, 0)]
-        for k, g in enumerate(garments):
-            ms.append(ShadedMesh(cloth_x[g.name][t], g.faces, g.rest_vertices, k + 1 + garment_hue, 1))
-        for n, cam in zip(names, cams):
-            rgb, mask, label = shade_meshes(ms, cam, supersample, BACKGROUND)
-            # labels stored no larger than the mask so that 8-bit rounding keeps label <= mask
-            label = np.minimum(label, mask)
-            write_png(out / "images" / n / frame_name(t), rgb)
-            write_png(out / "masks" / n / frame_name(t), mask)
-            write_png(out / "labels" / n / frame_name(t), label)
+    for stale in (out.rglob(".*.tmp*") if resume else ()):  # a temporary file of a forced (second) Ctrl-C
+        stale.unlink()
+    with StepBoundaries() as at_boundary:  # a Ctrl-C waits for the frame's files to be written
+        for t in tqdm(todo, desc="rasterize", unit="frame", disable=not progress):
+            at_boundary()
+            _render_frame(out, t, names, cams, body_x, bf, rest_b, garments, cloth_x, garment_hue, supersample)
     atomic_write_json(gt / "material.json", material_record(garments))
     for name in test_motions:
         test_scene = replace(scene, motion={"name": name, "file": None, "params": {}, "speed": 1.0})

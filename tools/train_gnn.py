@@ -7,6 +7,17 @@ Writes OUT/NAME.pt (inference weights), OUT/NAME.json (config + summary), OUT/NA
 (per-iteration loss and validation error) and a resumable OUT/NAME_state.pt; --resume
 continues an interrupted run with the same options. The classical-solver pool is cached in
 --pool (default out/gnn_pool, outside the package).
+
+Data-parallel, on one machine or several (torch.distributed: gloo on CPU, nccl on GPU):
+
+    torchrun --nproc_per_node 2 tools/train_gnn.py --batch 4 --minutes 32 --threads 1
+    torchrun --nnodes 2 --node_rank R --nproc_per_node 8 --rdzv_backend c10d \
+             --rdzv_endpoint HOST:29500 tools/train_gnn.py --batch 16 --pool /shared/gnn_pool
+
+--batch is the global batch: the same options give the same weights (to float rounding) on
+any number of ranks. Rank 0 writes the outputs; the ranks share the pool's simulation
+(--pool on a shared disk, or each node simulates what it cannot read); --resume works with
+any number of ranks.
 """
 import argparse
 import sys
@@ -16,7 +27,34 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pica_ti.errors import PicaError  # noqa: E402
 from pica_ti.io import check_out_dir  # noqa: E402
+from pica_ti.nn.distributed import SINGLE, init_from_env, shutdown  # noqa: E402
 from pica_ti.nn.train import TrainConfig, train  # noqa: E402
+
+
+FIELDS = ("iterations", "minutes", "seed", "latent", "steps", "levels", "sequences", "frames", "lr", "max_rollout",
+          "motion_jitter", "lr_final", "collision_w0", "init", "loss", "correct_clusters", "correct_smooth",
+          "correct_sweeps", "threads", "batch")
+
+
+def config_from_file(path: str) -> dict:
+    """TrainConfig fields from a JSON file: a run's NAME.json (its "train_config") or a plain
+    object of fields; PicaError naming the file and any field TrainConfig does not have."""
+    import json
+
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise PicaError(f"{p}: cannot read a JSON training config ({exc})") from None
+    data = data.get("train_config", data) if isinstance(data, dict) else data
+    if not isinstance(data, dict):
+        raise PicaError(f"{p}: expected a JSON object of TrainConfig fields")
+    known = set(TrainConfig().to_json())
+    bad = sorted(set(data) - known)
+    if bad:
+        raise PicaError(f"{p}: unknown training setting(s) {', '.join(bad)} (TrainConfig has {', '.join(sorted(known))})")
+    d = TrainConfig()
+    return {k: (tuple(v) if isinstance(getattr(d, k), tuple) and isinstance(v, list) else v) for k, v in data.items()}
 
 
 def main(argv=None) -> int:
@@ -25,48 +63,59 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="pica_ti/nn/weights", help="output folder")
     ap.add_argument("--name", default="gnn_small_jitter", help="file stem of the outputs (default: the committed default's)")
     ap.add_argument("--pool", default="out/gnn_pool", help="folder caching the classical rollouts")
-    ap.add_argument("--iterations", type=int, default=d.iterations, help="training samples (curriculum length)")
-    ap.add_argument("--minutes", type=float, default=None, help="stop after this much wall-clock time")
-    ap.add_argument("--seed", type=int, default=d.seed)
-    ap.add_argument("--latent", type=int, default=d.latent, help="latent width")
-    ap.add_argument("--steps", type=int, default=d.steps, help="message-passing steps")
-    ap.add_argument("--levels", type=int, default=d.levels, help="graph levels the network supports")
-    ap.add_argument("--sequences", type=int, default=d.sequences, help="classical rollouts in the pool")
-    ap.add_argument("--frames", type=int, default=d.frames, help="frames per rollout")
-    ap.add_argument("--lr", type=float, default=d.lr)
-    ap.add_argument("--max-rollout", type=int, default=d.max_rollout)
-    ap.add_argument("--motion-jitter", type=float, default=d.motion_jitter,
-                    help="draw each training motion's parameters within default*(1 +- J) (0: defaults)")
-    ap.add_argument("--lr-final", type=float, default=d.lr_final, help="learning rate at the last iteration")
-    ap.add_argument("--collision-w0", type=float, default=d.collision_w0,
-                    help="initial weight of the collision penalty (1: no ramp, for fine-tuning)")
+    ap.add_argument("--config", default=None,
+                    help="start from the settings of this JSON (a run's NAME.json, or an object of TrainConfig "
+                         "fields); the options below override it")
+    ap.add_argument("--iterations", type=int, help=f"training iterations (curriculum length; {d.iterations})")
+    ap.add_argument("--batch", type=int, help=f"samples per iteration, over all ranks ({d.batch})")
+    ap.add_argument("--minutes", type=float, help="stop after this much wall-clock time")
+    ap.add_argument("--seed", type=int, help=f"({d.seed})")
+    ap.add_argument("--latent", type=int, help=f"latent width ({d.latent})")
+    ap.add_argument("--steps", type=int, help=f"message-passing steps ({d.steps})")
+    ap.add_argument("--levels", type=int, help=f"graph levels the network supports ({d.levels})")
+    ap.add_argument("--sequences", type=int, help=f"classical rollouts in the pool ({d.sequences})")
+    ap.add_argument("--frames", type=int, help=f"frames per rollout ({d.frames})")
+    ap.add_argument("--lr", type=float, help=f"({d.lr})")
+    ap.add_argument("--max-rollout", type=int, help=f"({d.max_rollout})")
+    ap.add_argument("--motion-jitter", type=float,
+                    help=f"draw each training motion's parameters within default*(1 +- J) (0: defaults; {d.motion_jitter})")
+    ap.add_argument("--lr-final", type=float, help=f"learning rate at the last iteration ({d.lr_final})")
+    ap.add_argument("--collision-w0", type=float,
+                    help=f"initial weight of the collision penalty (1: no ramp, for fine-tuning; {d.collision_w0})")
     ap.add_argument("--init", default=None, help="start from this checkpoint's weights (fine-tuning)")
-    ap.add_argument("--loss", choices=("energy", "cycle"), default=d.loss,
-                    help="energy: the incremental potential (HOOD); cycle: the length of the two-grid "
+    ap.add_argument("--loss", choices=("energy", "cycle"),
+                    help="energy: the incremental potential (HOOD; default); cycle: the length of the two-grid "
                          "correction's descent from the network's answer")
-    ap.add_argument("--correct-clusters", type=int, default=d.correct_clusters, help="clusters of that correction")
-    ap.add_argument("--correct-smooth", type=int, default=d.correct_smooth, help="its Jacobi smoothing steps")
-    ap.add_argument("--correct-sweeps", type=int, default=d.correct_sweeps, help="its smoothing sweeps")
-    ap.add_argument("--threads", type=int, default=None, help="torch threads")
-    ap.add_argument("--resume", action="store_true", help="continue from OUT/NAME_state.pt")
+    ap.add_argument("--correct-clusters", type=int, help=f"clusters of that correction ({d.correct_clusters})")
+    ap.add_argument("--correct-smooth", type=int, help=f"its Jacobi smoothing steps ({d.correct_smooth})")
+    ap.add_argument("--correct-sweeps", type=int, help=f"its smoothing sweeps ({d.correct_sweeps})")
+    ap.add_argument("--threads", type=int, help="torch threads (per rank)")
+    ap.add_argument("--resume", action="store_true", help="continue from OUT/NAME_state.pt (any number of ranks)")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
-    cfg = TrainConfig(seed=a.seed, iterations=a.iterations, minutes=a.minutes, latent=a.latent, steps=a.steps,
-                      levels=a.levels, sequences=a.sequences, frames=a.frames, lr=a.lr, lr_final=a.lr_final,
-                      collision_w0=a.collision_w0, max_rollout=a.max_rollout, threads=a.threads, init=a.init,
-                      loss=a.loss, correct_clusters=a.correct_clusters, motion_jitter=a.motion_jitter,
-                      correct_smooth=a.correct_smooth, correct_sweeps=a.correct_sweeps)
+    ranks = SINGLE
     try:
-        check_out_dir(a.out)
-        check_out_dir(a.pool, "--pool")
-        tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name)
+        fields = config_from_file(a.config) if a.config else {}
+        fields.update({k: getattr(a, k) for k in FIELDS if getattr(a, k) is not None})
+        cfg = TrainConfig(**fields)
+        cfg.check()
+        ranks = init_from_env()
+        if ranks.main:
+            check_out_dir(a.out)
+            check_out_dir(a.pool, "--pool")
+        tr = train(cfg, Path(a.out), a.pool, resume=a.resume, progress=not a.quiet, name=a.name, ranks=ranks)
     except PicaError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"interrupted: state saved in {a.out}; rerun with --resume", file=sys.stderr)
+        if ranks.main:
+            print(f"interrupted: state saved in {a.out}; rerun with --resume", file=sys.stderr)
         return 130
-    print(f"trained {tr.it} iterations in {tr.seconds:.0f} s -> {Path(a.out) / (a.name + '.pt')}")
+    finally:
+        shutdown(ranks)
+    if ranks.main:
+        where = f" on {ranks.world} ranks" if ranks.active else ""
+        print(f"trained {tr.it} iterations{where} in {tr.seconds:.0f} s -> {Path(a.out) / (a.name + '.pt')}")
     return 0
 
 

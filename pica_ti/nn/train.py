@@ -36,6 +36,7 @@ from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_text
 from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
+from pica_ti.nn.distributed import SINGLE, Ranks, all_sum, any_rank, barrier, broadcast_parameters, sum_gradients
 
 
 
@@ -45,6 +46,10 @@ class TrainConfig:
 
     seed: int = 0
     iterations: int = 6000
+    # training samples (curriculum rollouts) per iteration, summed over the ranks of a
+    # data-parallel run: the global batch, so a run's result does not depend on how many
+    # processes share it
+    batch: int = 1
     minutes: float | None = None  # stop early when this wall-clock budget is spent
     lr: float = 5e-4
     lr_final: float = 3e-5
@@ -89,9 +94,19 @@ class TrainConfig:
             raise PicaError(f"train: motion_jitter must be in [0, 1), got {self.motion_jitter!r}")
         if self.loss not in ("energy", "cycle"):
             raise PicaError(f"train: loss must be 'energy' or 'cycle', got {self.loss!r}")
+        if not isinstance(self.batch, int) or self.batch < 1:
+            raise PicaError(f"train: batch must be a positive integer (samples per iteration), got {self.batch!r}")
 
     def to_json(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    def identity(self) -> dict:
+        """The settings that decide the weights: to_json() without the run's time budget and
+        threads, which a resumed run may change."""
+        return {k: v for k, v in self.to_json().items() if k not in RUNTIME_FIELDS}
+
+
+RUNTIME_FIELDS = ("minutes", "threads")
 
 
 def sample_material(rng: np.random.Generator) -> Material:
@@ -201,22 +216,35 @@ def _load_sequence(path: Path) -> "Sequence | None":
     return seq if isinstance(seq, Sequence) else None
 
 
-def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple[list, list]:
+def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True, ranks: Ranks = SINGLE) -> tuple[list, list]:
     """All pool sequences, simulated once and cached as pickles in ``pool_dir`` (a rerun or
-    resumed run reuses them; each file is written atomically)."""
+    resumed run reuses them; each file is written atomically). In a data-parallel run rank r
+    simulates the sequences j with j % world == r, then every rank loads them all."""
+    pool_dir = Path(pool_dir)
     pool_dir.mkdir(parents=True, exist_ok=True)
     train, val = pool_specs(cfg)
-    out = []
     jobs = [("train", i, s) for i, s in enumerate(train)] + [("val", i, s) for i, s in enumerate(val)]
-    for kind, i, s in tqdm(jobs, desc="pool (classical rollouts)", disable=not progress):
+
+    def cached(kind, i, s):
         key = f"{kind}_{i:03d}_{s['template']}_{s['motion']}_{s['edge_length']:.3f}_{cfg.frames}.pkl"
         path = pool_dir / key
-        seq = None
-        if path.is_file():
-            seq = _load_sequence(path)
-            if seq is not None and (seq.spec.get("material") != s["material"]
-                                    or seq.spec.get("params", {}) != s.get("params", {})):
-                seq = None
+        seq = _load_sequence(path) if path.is_file() else None
+        if seq is not None and (seq.spec.get("material") != s["material"]
+                                or seq.spec.get("params", {}) != s.get("params", {})):
+            seq = None
+        return path, seq
+
+    if ranks.active:
+        for j, (kind, i, s) in enumerate(jobs):
+            path, seq = cached(kind, i, s)
+            if j % ranks.world == ranks.rank and seq is None:
+                seq = make_sequence(s, cfg)
+                with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+                    pickle.dump(seq, fh)
+        barrier(ranks)
+    out = []
+    for kind, i, s in tqdm(jobs, desc="pool (classical rollouts)", disable=not progress):
+        path, seq = cached(kind, i, s)
         if seq is None:
             seq = make_sequence(s, cfg)
             with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -228,7 +256,7 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True) -> tuple
 class Trainer:
     """Owns the network, optimiser, pool and per-garment caches of one training run."""
 
-    def __init__(self, cfg: TrainConfig, train_pool: list, val_pool: list):
+    def __init__(self, cfg: TrainConfig, train_pool: list, val_pool: list, ranks: Ranks = SINGLE):
         from pica_ti.cloth.contacts import ContactSettings
         from pica_ti.nn.gnn import ClothGNN
 
@@ -248,6 +276,8 @@ class Trainer:
                                 f"this run builds {self.net.config}")
             self.net.load_state_dict(init.state_dict())
             self.net.train()
+        self.ranks = ranks
+        broadcast_parameters(ranks, self.net)
         self.opt = torch.optim.Adam(self.net.parameters(), lr=cfg.lr)
         self.contact = ContactSettings()
         self.dt = 1.0 / cfg.fps
@@ -298,54 +328,80 @@ class Trainer:
         floor = float(cache.masses.sum()) * 9.81 * 0.001
         return max(E0 - cache.kernels.energy(seq.x[t + 1]), floor)
 
-    def train_iteration(self) -> dict:
-        """One curriculum sample: a rollout of r network steps, one Adam step per step."""
+    def sample_batch(self, it: int) -> list[tuple[int, int]]:
+        """The iteration's global batch: ``cfg.batch`` (pool index, start frame) pairs. Every
+        rank draws all of them from the same generator, so the batch, and the generator's
+        state a checkpoint saves, do not depend on the number of ranks."""
+        r = self.rollout_length(it)
+        out = []
+        for _ in range(self.cfg.batch):
+            i = int(self.rng.integers(len(self.train_pool)))
+            out.append((i, int(self.rng.integers(1, len(self.train_pool[i].x) - r))))
+        return out
+
+    def step_loss(self, seq, cache, x, v, t: int, w: float, scale):
+        """The loss of one network step from state (x, v) at frame t, collision weight w:
+        (loss tensor, next state (N,3) m, the energy loss's scale)."""
         from pica_ti.kernels.energy import IncrementalPotential
 
+        x_new, inputs, prob = self.net_step(seq, cache, x, v, t, w)
+        if self.cfg.loss == "energy":
+            E = IncrementalPotential.apply(x_new, torch.as_tensor(cache.params), cache.kernels, inputs)
+            E0 = cache.kernels.energy(prob.x_pred)
+            if scale is None:
+                scale = self.loss_scale(cache, seq, t, E0)
+            # a rollout state far from equilibrium (k > 0) can drop far more than that: its
+            # weight is capped so one bad state does not swamp the batch (a positive
+            # detached weight changes the step size, not the minimiser)
+            return (E - E0) / max(scale, float(E0 - E.detach())), x_new.detach().numpy(), scale
+        # the correction descends the energy from the network's answer; the loss is the
+        # mass-weighted mean squared length of that descent (mm^2): zero only where the
+        # answer needs no correction. Unlike the energy, it weighs the soft, smooth modes
+        # (the whole skirt lagging) like the stiff ones, and its fixed point is a minimum.
+        x1 = self.corrected(seq, cache, prob, x_new.detach().numpy().astype(np.float64))
+        wm = torch.from_numpy(cache.masses * ~seq.model.pinned)
+        d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
+        return (wm * d2).sum() / wm.sum() / 1e-6, x1, scale
+
+    def train_iteration(self) -> dict:
+        """One iteration: ``cfg.batch`` curriculum samples, each a rollout of r network steps,
+        with one Adam step per rollout step on the batch's mean loss. In a data-parallel run
+        rank k takes samples k, k + world, ...; the gradients are summed over ranks before the
+        step, so every rank takes the same step as a single process with the whole batch."""
         it = self.it
-        seq = self.train_pool[self.rng.integers(len(self.train_pool))]
-        cache = self.cache(seq)
+        batch = self.sample_batch(it)
+        mine = batch[self.ranks.rank::self.ranks.world]
         r = self.rollout_length(it)
-        t = int(self.rng.integers(1, len(seq.x) - r))
-        x, v = seq.x[t].copy(), seq.v[t].copy()
         for g in self.opt.param_groups:
             g["lr"] = self.lr(it)
         w = self.collision_weight(it)
-        params = torch.as_tensor(cache.params)
-        scale = None
+        states = []
+        for i, t in mine:
+            seq = self.train_pool[i]
+            states.append([seq, self.cache(seq), t, seq.x[t].copy(), seq.v[t].copy(), None])
         losses = []
         for k in range(r):
-            x_new, inputs, prob = self.net_step(seq, cache, x, v, t + k, w)
-            x_next = None
-            if self.cfg.loss == "energy":
-                E = IncrementalPotential.apply(x_new, params, cache.kernels, inputs)
-                E0 = cache.kernels.energy(prob.x_pred)
-                if scale is None:
-                    scale = self.loss_scale(cache, seq, t, E0)
-                # a rollout state far from equilibrium (k > 0) can drop far more than that: its
-                # weight is capped so one bad state does not swamp the batch (a positive
-                # detached weight changes the step size, not the minimiser)
-                loss = (E - E0) / max(scale, float(E0 - E.detach()))
-            else:
-                # the correction descends the energy from the network's answer; the loss is the
-                # mass-weighted mean squared length of that descent (mm^2): zero only where the
-                # answer needs no correction. Unlike the energy, it weighs the soft, smooth modes
-                # (the whole skirt lagging) like the stiff ones, and its fixed point is a minimum.
-                x1 = self.corrected(seq, cache, prob, x_new.detach().numpy().astype(np.float64))
-                wm = torch.from_numpy(cache.masses * ~seq.model.pinned)
-                d2 = ((x_new - torch.from_numpy(x1)) ** 2).sum(1)
-                loss = (wm * d2).sum() / wm.sum() / 1e-6
-                x_next = x1
             self.opt.zero_grad()
-            loss.backward()
+            total, bad = 0.0, 0
+            nexts = []
+            for st in states:
+                seq, cache, t, x, v, scale = st
+                loss, xn, st[5] = self.step_loss(seq, cache, x, v, t + k, w, scale)
+                (loss / self.cfg.batch).backward()
+                total += float(loss.detach())
+                bad += int(not np.isfinite(xn).all())
+                nexts.append(xn)
+            stats = torch.tensor([total, float(bad)], dtype=torch.float64)
+            all_sum(self.ranks, stats)
+            if stats[1] > 0:  # every rank raises together
+                raise PicaError(f"training diverged at iteration {it} (non-finite positions)")
+            sum_gradients(self.ranks, list(self.net.parameters()))
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), self.cfg.clip)
             self.opt.step()
-            xn = x_new.detach().numpy() if x_next is None else x_next
-            if not np.isfinite(xn).all():
-                raise PicaError(f"training diverged at iteration {it} (non-finite positions)")
-            v = (xn - x) / self.dt
-            x = xn
-            losses.append(float(loss.detach()))
+            for st, xn in zip(states, nexts):
+                st[4] = (xn - st[3]) / self.dt
+                st[3] = xn
+            losses.append(float(stats[0]) / self.cfg.batch)
         self.it += 1
         return {"it": it, "loss": float(np.mean(losses)), "rollout": r, "w_collision": w, "lr": self.lr(it)}
 
@@ -424,40 +480,59 @@ def export_weights(trainer: Trainer, path: Path, extra: dict | None = None) -> N
 
 
 def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume: bool = False,
-          progress: bool = True, name: str = "gnn_small_jitter") -> Trainer:
+          progress: bool = True, name: str = "gnn_small_jitter", ranks: Ranks = SINGLE) -> Trainer:
     """Run (or resume) a training run; writes ``out_dir/{name}.pt`` (weights),
     ``{name}.json`` (config and summary), ``{name}_log.jsonl`` (per-iteration log) and a
-    resumable ``{name}_state.pt`` every ``checkpoint_every`` iterations and on Ctrl-C."""
+    resumable ``{name}_state.pt`` every ``checkpoint_every`` iterations and on Ctrl-C.
+
+    Under ``torchrun`` pass :func:`pica_ti.nn.distributed.init_from_env`'s ranks: they share
+    the pool's simulation and each iteration's batch; rank 0 alone validates, logs and writes.
+    A checkpoint holds no trace of the number of ranks, so any number may resume it."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    cfg.check()
+    if cfg.batch < ranks.world:
+        raise PicaError(f"train: batch {cfg.batch} is smaller than the {ranks.world} ranks: every rank needs at "
+                        f"least one sample per iteration (--batch {ranks.world} or more)")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     pool_dir = Path(pool_dir) if pool_dir else out_dir / "pool"
-    train_pool, val_pool = build_pool(cfg, pool_dir, progress)
-    tr = Trainer(cfg, train_pool, val_pool)
+    main = ranks.main
+    train_pool, val_pool = build_pool(cfg, pool_dir, progress and main, ranks)
+    tr = Trainer(cfg, train_pool, val_pool, ranks)
     state_path = out_dir / f"{name}_state.pt"
     if resume and state_path.is_file():
         st = torch.load(state_path, map_location="cpu", weights_only=False)
-        if st.get("train_config") != cfg.to_json():
-            raise PicaError(f"{state_path}: was written with another training config; resume with the same "
-                            f"options or start afresh without --resume")
+        saved = {k: v for k, v in (st.get("train_config") or {}).items() if k not in RUNTIME_FIELDS}
+        if saved != cfg.identity():
+            differ = sorted(k for k in set(saved) | set(cfg.identity()) if saved.get(k) != cfg.identity().get(k))
+            raise PicaError(f"{state_path}: was written with another training config (differs in "
+                            f"{', '.join(differ)}); resume with the same options or start afresh without --resume")
         tr.load_state(st)
     log_path = out_dir / f"{name}_log.jsonl"
 
     def save():
-        atomic_torch_save(tr.state(), state_path)
-        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in tr.log))
+        if main:
+            atomic_torch_save(tr.state(), state_path)
+            atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in tr.log))
 
-    bar = tqdm(total=cfg.iterations, initial=tr.it, desc="train_gnn", unit="it", disable=not progress)
+    bar = tqdm(total=cfg.iterations, initial=tr.it, desc="train_gnn", unit="it", disable=not (progress and main))
     t_start = time.perf_counter() - tr.seconds
+    boundaries = StepBoundaries()
     try:
-        with StepBoundaries() as at_boundary:
+        with boundaries as at_boundary:
             while tr.it < cfg.iterations:
-                at_boundary()  # a Ctrl-C stops between iterations: the saved state resumes exactly
+                if ranks.active:
+                    # every rank stops at the same boundary, or the others wait for it forever
+                    if any_rank(ranks, boundaries.pending):
+                        boundaries.pending = False
+                        raise KeyboardInterrupt
+                else:
+                    at_boundary()  # a Ctrl-C stops between iterations: the saved state resumes exactly
                 rec = tr.train_iteration()
                 tr.seconds = time.perf_counter() - t_start
                 rec["seconds"] = round(tr.seconds, 2)
-                if tr.it % cfg.val_every == 0 or tr.it == cfg.iterations:
+                if main and (tr.it % cfg.val_every == 0 or tr.it == cfg.iterations):
                     rec.update(tr.validate())
                 tr.log.append(rec)
                 bar.update(1)
@@ -465,7 +540,7 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
                                 val=f"{rec.get('val_step_err_mm', float('nan')):.2f}")
                 if tr.it % cfg.checkpoint_every == 0:
                     save()
-                if cfg.minutes is not None and tr.seconds > 60 * cfg.minutes:
+                if any_rank(ranks, cfg.minutes is not None and tr.seconds > 60 * cfg.minutes):
                     break
     except ForcedInterrupt:  # a second Ctrl-C inside an iteration: the last checkpoint stands
         raise
@@ -474,13 +549,16 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
         raise
     bar.close()
     save()
-    summary = {"iterations": tr.it, "seconds": round(tr.seconds, 1), "parameters": tr.net.num_parameters(),
-               "final_val_step_err_mm": tr.validate().get("val_step_err_mm"),
-               "pool": [s.spec for s in train_pool], "val_pool": [s.spec for s in val_pool],
-               "machine": _machine()}
-    export_weights(tr, out_dir / f"{name}.pt", {"val_step_err_mm": summary["final_val_step_err_mm"]})
-    atomic_write_text(out_dir / f"{name}.json", json.dumps({"train_config": cfg.to_json(), "network": tr.net.config,
-                                                            "summary": summary}, indent=1))
+    if main:
+        summary = {"iterations": tr.it, "seconds": round(tr.seconds, 1), "parameters": tr.net.num_parameters(),
+                   "final_val_step_err_mm": tr.validate().get("val_step_err_mm"),
+                   "pool": [s.spec for s in train_pool], "val_pool": [s.spec for s in val_pool],
+                   "machine": _machine(), "ranks": ranks.world}
+        export_weights(tr, out_dir / f"{name}.pt", {"val_step_err_mm": summary["final_val_step_err_mm"]})
+        atomic_write_text(out_dir / f"{name}.json", json.dumps({"train_config": cfg.to_json(),
+                                                                "network": tr.net.config, "summary": summary},
+                                                               indent=1))
+    barrier(ranks)  # no rank returns before the outputs exist
     return tr
 
 

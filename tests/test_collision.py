@@ -597,3 +597,28 @@ def test_face_subset_of_a_larger_vertex_array():
     f = res["face"] >= 0
     assert np.allclose(res["distance"][f], D[f], atol=_tol())
     assert col._grid[0].min() > -1.0  # the grid covers the used vertices only
+
+
+def test_body_signed_distance_follows_the_body_and_matches_the_numpy_query():
+    """The rollouts' penetration metric (sim.metrics.BodySignedDistance, the Taichi grid,
+    refitted per frame) against the scipy/numpy TriangleMeshQuery it replaced: the same
+    signed distances on a moving body, points deep inside included; beyond REACH, outside."""
+    from pica_ti.sim.metrics import BodySignedDistance, frame_metrics
+
+    V, F = perturbed_sphere(seed=3)
+    sdf = BodySignedDistance(F, len(V))
+    rng = np.random.default_rng(0)
+    for shift in ((0.0, 0.0, 0.0), (0.05, -0.02, 0.1)):
+        Vt = V + np.array(shift)
+        P = Vt.mean(0) + rng.uniform(-0.5, 0.5, (400, 3))  # inside (to the centre) and outside
+        ref, _ = TriangleMeshQuery(Vt, F).signed_distance(P)
+        got = sdf(Vt, P)
+        assert (ref < 0).sum() > 20 and ref.min() < -0.1  # deep points are tested
+        assert np.array_equal(got < 0, ref < 0)
+        np.testing.assert_allclose(got, ref, atol=_tol())
+        m_ref = frame_metrics(P, P, 0.1, np.array([[0, 1]]), np.array([1.0]), Vt, F)
+        m_got = frame_metrics(P, P, 0.1, np.array([[0, 1]]), np.array([1.0]), Vt, F, sdf)
+        assert m_got["penetration_fraction"] == m_ref["penetration_fraction"] > 0
+        assert m_got["penetration_depth_max"] == pytest.approx(m_ref["penetration_depth_max"], abs=_tol())
+    far = sdf(V, np.array([[5.0, 0.0, 0.0]]))
+    assert far[0] == np.inf

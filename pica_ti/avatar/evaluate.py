@@ -32,7 +32,7 @@ from pica_ti.body.rig import linear_blend_skinning
 from pica_ti.cloth.model import ClothModel
 from pica_ti.errors import PicaError
 from pica_ti.mesh.query import TriangleMeshQuery
-from pica_ti.sim.metrics import frame_metrics
+from pica_ti.sim.metrics import BodySignedDistance, frame_metrics
 
 METHODS = ("physics", "lbs", "nearest")
 #: alpha / mask level above which a pixel belongs to the person in the masked scores
@@ -183,6 +183,7 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
         model = model or ClothModel.from_mesh(CLOTHING, layers.cloth_rest, layers.cloth_faces, layers.pinned)
         rows = []
         poses = np.asarray(motion.rotvec[:n], np.float64)
+        sdf = None
         for t, imgs, alphas, _, _ in render_frames(av, body_x, cloth_x, poses, cams, bg, frame_of,
                                                   progress=progress, desc=f"evaluate [{method}]"):
             ps, ss = [], []
@@ -193,8 +194,10 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
                 ss.append(masked_ssim(imgs[k], truth, region))
                 if t == mid and k == 0:
                     strips[method] = (imgs[k], truth)
+            if sdf is None:
+                sdf = BodySignedDistance(layers.body_faces, len(body_x[t]))
             fm = frame_metrics(cloth_x[max(t - 1, 0)], cloth_x[t], 1.0 / fps, model.edges, model.rest_lengths,
-                               body_x[t], layers.body_faces)  # against the animated body
+                               body_x[t], layers.body_faces, sdf)  # against the animated body
             rows.append({"frame": t, "psnr_masked": float(np.mean(ps)), "ssim_masked": float(np.mean(ss)),
                          "cloth_error_mm": surface_error_mm(cloth_x[t], layers.cloth_faces, gt[t], gt_faces),
                          "penetration_fraction": fm["penetration_fraction"], "stretch_max": fm["stretch_max"]})

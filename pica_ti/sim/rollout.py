@@ -24,7 +24,7 @@ from pica_ti.cloth.stepper import SkinnedStepper, Stepper, make_stepper
 from pica_ti.errors import PicaError
 from pica_ti.interrupt import StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_json, write_frame_meshes, write_xdmf_sequence
-from pica_ti.sim.metrics import frame_metrics, summarise, worst
+from pica_ti.sim.metrics import BodySignedDistance, frame_metrics, summarise, worst
 from pica_ti.sim.scene import Scene
 
 
@@ -157,7 +157,8 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
     dt = setup.dt
     traj = {m.name: [s.x.copy()] for m, s in zip(models, states)}
     vel = {m.name: [s.v.copy()] for m, s in zip(models, states)}
-    per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, setup.body_x[0], setup.body_faces)]
+    sdf = BodySignedDistance(setup.body_faces, len(setup.body_x[0]))
+    per_frame = {m.name: [frame_metrics(s.x, s.x, dt, m.edges, m.rest_lengths, setup.body_x[0], setup.body_faces, sdf)]
                  for m, s in zip(models, states)}
     step_times: list = []
     start = 1
@@ -183,6 +184,7 @@ def rollout(stepper: Stepper | None, setup: Setup, on_frame: Callable | None = N
     bar = tqdm(range(start, n), desc=desc or setup.name, unit="frame", disable=not progress or n < 2,
                initial=start - 1, total=n - 1)
     run = _Run(setup, per_garment, states, traj, vel, per_frame, step_times)
+    run.sdf = sdf
     t = None
     try:
         with StepBoundaries() as at_boundary:
@@ -212,6 +214,7 @@ class _Run:
     def __init__(self, setup, steppers, states, traj, vel, per_frame, step_times):
         self.setup, self.steppers, self.states = setup, steppers, states
         self.traj, self.vel, self.per_frame, self.step_times = traj, vel, per_frame, step_times
+        self.sdf = None  # the rollout's BodySignedDistance, set by rollout()
 
     def frame(self, t: int) -> None:
         """Advance every garment from frame t-1 to t; time the stepping only."""
@@ -222,7 +225,7 @@ class _Run:
             new = self.steppers[i].step(m, self.states[i], s.frames[t - 1], s.frames[t], s.dt)
             spent += time.perf_counter() - t0
             self.per_frame[m.name].append(frame_metrics(self.states[i].x, new.x, s.dt, m.edges, m.rest_lengths,
-                                                        s.body_x[t], s.body_faces))
+                                                        s.body_x[t], s.body_faces, self.sdf))
             self.states[i] = new
             self.traj[m.name].append(new.x.copy())
             self.vel[m.name].append(new.v.copy())

@@ -16,7 +16,7 @@ from pica_ti.cloth.model import ClothModel
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.cloth.material import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.cloth.twogrid import (_GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
+from pica_ti.cloth.twogrid import (GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
                             two_grid_cycle)
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
@@ -80,7 +80,7 @@ def test_galerkin_matrix_matches_hessian_vector_products():
     K.update_hessian()
     lab = cluster_labels(m.rest, m.faces, m.pinned, 6)
     C, n = 6, m.num_vertices
-    Hc = _GalerkinPlan(m, lab, C).assemble(K)
+    Hc = GalerkinPlan(m, lab, C).assemble(K)
     # independent: P^T (H P) with H P column by column from the matrix-free kernel
     ref = np.zeros((3 * C, 3 * C))
     for c in range(C):

@@ -35,6 +35,13 @@ METHODS = {
                            "implicit n2 cg64 (first pass 1)"),
     "classical-n2-cg48": Method("classical", dict(newton_iters=2, cg_iters=48), "implicit n2 cg50"),
     "classical-n1": Method("classical", dict(newton_iters=1, cg_iters=32, contact_passes=1), "implicit n1 cg30"),
+    # the default's Newton settings with the two-level preconditioner in PCG (block Jacobi plus
+    # a Galerkin solve over 64 clusters, assembled for every Hessian)
+    "classical-pcg2": Method("classical", dict(linear_solver="pcg2", coarse_clusters=64),
+                             "implicit n8 cg128, two-level PCG c64"),
+    "classical-n3-pcg2": Method("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64,
+                                                  linear_solver="pcg2", coarse_clusters=64),
+                                "implicit n3 cg64 (first pass 1), two-level PCG c64"),
     # no Newton: per contact pass a two-grid cycle (Galerkin step over 128 clusters, Jacobi
     # smoothing: 1 step in the first pass, 3 in the second, Galerkin step); the same cycle as
     # the neural stepper's, from the inertial guess instead of the network's answer
@@ -72,7 +79,8 @@ COMPARE_DEFAULT = ("reference", "classical", "classical-n3", "classical-n2", "cl
                    "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
                    "jacobi+cycle", "jacobi+cycle4", "jacobi+c128", "skinned")
 #: the cloth benchmark's rows (after the reference), in order
-BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-direct", "explicit",
+BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-pcg2",
+                 "classical-n3", "classical-n3-pcg2", "classical-direct", "explicit",
                  "classical-2grid", "neural+cycle", "neural+c128", "neural", "neural-raw", "neural+n1")
 #: the pica_ti rows of the Newton side-by-side (body-free, classical only)
 NEWTON_PICA = ("classical-n1", "classical-n2-cg48", "classical")

@@ -50,7 +50,9 @@ class ImplicitEulerStepper(Stepper):
     newton_iters: at most this many Newton iterations per contact pass; tol: stop when the
     largest vertex update is below tol metres; cg_iters, cg_tol: inner solve limits (relative
     residual); substeps: implicit steps per frame, or "auto" (see :meth:`auto_substeps`);
-    linear_solver: "direct" (sparse Cholesky, robust for stiff cloth) or "pcg" (matrix-free).
+    linear_solver: "direct" (sparse Cholesky, robust for stiff cloth), "pcg" (matrix-free,
+    block Jacobi) or "pcg2" (matrix-free, block Jacobi plus a Galerkin solve over
+    ``coarse_clusters`` vertex clusters: the two-level preconditioner, see :meth:`_coarse`).
     solver: "newton" (the above) or "twogrid": per contact pass, one two-grid cycle, a
     Galerkin Newton step over ``clusters`` vertex clusters (:mod:`pica_ti.cloth.twogrid`),
     block-Jacobi smoothing steps (1 in the first pass, ``smooth`` in the last) and a second
@@ -63,19 +65,22 @@ class ImplicitEulerStepper(Stepper):
     def __init__(self, newton_iters: int = 8, tol: float = 1e-4, cg_iters: int = 128, cg_tol: float = 1e-3,
                  substeps: int | str = "auto", contact: ContactSettings | None = None, contact_passes: int = 2,
                  first_pass_iters: int | None = 2, linear_solver: str = "pcg", solver: str = "newton",
-                 clusters: int = 128, smooth: int = 3):
+                 clusters: int = 128, smooth: int = 3, coarse_clusters: int = 64):
         for k, v in (("newton_iters", newton_iters), ("cg_iters", cg_iters), ("contact_passes", contact_passes),
-                     ("clusters", clusters), ("smooth", smooth)):
+                     ("clusters", clusters), ("smooth", smooth), ("coarse_clusters", coarse_clusters)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise PicaError(f"stepper '{self.name}': {k} must be an integer >= 1, got {v!r}")
         if not (isinstance(tol, (int, float)) and tol > 0) or not (isinstance(cg_tol, (int, float)) and 0 < cg_tol < 1):
             raise PicaError(f"stepper '{self.name}': tol must be > 0 and cg_tol in (0, 1), got {tol!r}, {cg_tol!r}")
         check_substeps(self.name, substeps)
-        if linear_solver not in ("direct", "pcg"):
-            raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct' or 'pcg', got {linear_solver!r}")
+        if linear_solver not in ("direct", "pcg", "pcg2"):
+            raise PicaError(f"stepper '{self.name}': linear_solver must be 'direct', 'pcg' or 'pcg2', "
+                            f"got {linear_solver!r}")
         if solver not in ("newton", "twogrid"):
             raise PicaError(f"stepper '{self.name}': solver must be 'newton' or 'twogrid', got {solver!r}")
         self.linear_solver = linear_solver
+        self.coarse_clusters = coarse_clusters
+        self.coarse_cache = GarmentCache(self._coarse_space)
         self.solver, self.clusters, self.smooth = solver, clusters, smooth
         self.newton_iters, self.tol, self.cg_iters, self.cg_tol = newton_iters, tol, cg_iters, cg_tol
         self.substeps = substeps
@@ -178,6 +183,23 @@ class ImplicitEulerStepper(Stepper):
 
         return cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
 
+    def _coarse_space(self, model: ClothModel, _body):
+        """(labels, CoarseSpace) of the two-level preconditioner, built once per garment."""
+        from pica_ti.cloth.twogrid import cluster_labels
+        from pica_ti.kernels.energy import CoarseSpace
+
+        labels = cluster_labels(model.rest, model.faces, model.pinned, self.coarse_clusters)
+        return labels, (CoarseSpace(labels) if labels.max() >= 0 else None)
+
+    def _coarse(self, K: ClothKernels):
+        """The cluster space with this Hessian's coarse inverse set, or None (no free vertex,
+        or a matrix that is not positive definite): see
+        :func:`pica_ti.cloth.twogrid.two_level_preconditioner`."""
+        from pica_ti.cloth.twogrid import two_level_preconditioner
+
+        labels, space = self.coarse_cache.get(K.model, None)
+        return None if space is None else two_level_preconditioner(K, K.model, labels, space)
+
     def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
                  smooth: int) -> np.ndarray:
         from pica_ti.cloth.twogrid import two_grid_cycle
@@ -199,6 +221,11 @@ class ImplicitEulerStepper(Stepper):
                 ok = K.direct()
                 if not ok:  # a failed factorisation falls back to CG for this iteration
                     rep.cg += K.pcg(self.cg_iters, self.cg_tol)
+            elif self.linear_solver == "pcg2":
+                # assembled for every Hessian: reusing the pass's first one (any fixed SPD
+                # preconditioner keeps CG exact) gave back most of the saved iterations
+                # (787-vertex skirt: 5800 CG iterations against 3419 fresh and 6390 without)
+                rep.cg += K.pcg(self.cg_iters, self.cg_tol, self._coarse(K))
             else:
                 rep.cg += K.pcg(self.cg_iters, self.cg_tol)
             gdx, step_max = K.dir_stats()

@@ -328,6 +328,17 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 for c in ti.static(range(3)):
                     out[off2 + 9 * q + 3 * r + c] = Dv[r, c]
 
+    @ti.kernel
+    def galerkin_sum(rows: ti.i32, rptr: If, ridx: If, rsign: Sf, values: Sf, out: Df):
+        """out[i] = sum_k rsign[k] values[ridx[k]] over row i's entries k (CSR; f64 sums): the
+        Galerkin matrix's entries from the element values, one write per entry, no atomics."""
+        ti.loop_config(serialize=serial)
+        for i in range(rows):
+            a = ti.cast(0.0, ti.f64)
+            for k in range(rptr[i], rptr[i + 1]):
+                a += ti.cast(rsign[k] * values[ridx[k]], ti.f64)
+            out[i] = a
+
     @ti.func
     def matvec(ns, nh, n, spr: ti.template(), Hs: ti.template(), hin: ti.template(), hg: ti.template(),
                hc: ti.template(), pinned: ti.template(), vptr: ti.template(), vslot: ti.template(),
@@ -413,6 +424,89 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             for v in range(n):
                 p[v] = z[v] + ti.cast(beta, real) * p[v]
 
+    A2 = ti.types.ndarray(dtype=real, ndim=2)
+
+    @ti.func
+    def precondition_two_level(n, nc, Pinv: ti.template(), r: ti.template(), z: ti.template(), cl: ti.template(),
+                               cstart: ti.template(), cmem: ti.template(), Ainv: ti.template(), rc: ti.template(),
+                               yc: ti.template()):
+        """z = Pinv r + P Ainv P^T r: block Jacobi plus the cluster-space (Galerkin) solve,
+        additive, so the preconditioner stays symmetric positive definite. Restriction runs
+        over clusters and their member lists, the dense solve over rows: one write each, no
+        atomics."""
+        ti.loop_config(serialize=serial)
+        for c in range(nc):
+            acc3 = ti.Vector.zero(real, 3)
+            for k in range(cstart[c], cstart[c + 1]):
+                acc3 += r[cmem[k]]
+            for d in ti.static(range(3)):
+                rc[3 * c + d] = acc3[d]
+        ti.loop_config(serialize=serial)
+        for i in range(3 * nc):
+            a = ti.cast(0.0, real)
+            for j in range(3 * nc):
+                a += Ainv[i, j] * rc[j]
+            yc[i] = a
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            zv = Pinv[v] @ r[v]
+            c = cl[v]
+            if c >= 0:
+                zv += ti.Vector([yc[3 * c], yc[3 * c + 1], yc[3 * c + 2]])
+            z[v] = zv
+
+    @ti.kernel
+    def pcg2_start(n: ti.i32, nc: ti.i32, grad: Vf, Pinv: Mf, r: Vf, z: Vf, p: Vf, dx: Vf, cl: If, cstart: If,
+                   cmem: If, Ainv: A2, rc: Sf, yc: Sf):
+        """pcg_start with the two-level preconditioner."""
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            r[v] = -grad[v]
+            dx[v] = ti.Vector.zero(real, 3)
+        precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, Ainv, rc, yc)
+        red[1][None] = 0.0
+        red[2][None] = 0.0
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            p[v] = z[v]
+            red[1][None] += ti.cast(r[v].dot(z[v]), ti.f64)
+            red[2][None] += ti.cast(r[v].dot(r[v]), ti.f64)
+
+    @ti.kernel
+    def pcg2_block(ns: ti.i32, nh: ti.i32, n: ti.i32, nc: ti.i32, tol2: ti.f64, spr: I2, Hs: Mf, hin: I4, hg: Vf,
+                   hc: Sf, pinned: If, vptr: If, vslot: If, slot_v: Vf, D: Mf, Pinv: Mf, p: Vf, Ap: Vf, dx: Vf,
+                   r: Vf, z: Vf, cg: Df, cl: If, cstart: If, cmem: If, Ainv: A2, rc: Sf, yc: Sf):
+        """pcg_block with the two-level preconditioner (the same recurrences)."""
+        for _ in ti.static(range(CG_BLOCK)):
+            matvec(ns, nh, n, spr, Hs, hin, hg, hc, pinned, vptr, vslot, slot_v, D, p, Ap)
+            alpha = ti.cast(0.0, ti.f64)
+            if cg[2] == 0.0 and red[0][None] > 0.0:
+                alpha = cg[0] / red[0][None]
+                cg[3] += 1.0
+            else:
+                cg[2] = 1.0
+            ti.loop_config(serialize=serial)
+            for v in range(n):
+                dx[v] += ti.cast(alpha, real) * p[v]
+                r[v] = r[v] - ti.cast(alpha, real) * Ap[v]
+            precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, Ainv, rc, yc)
+            red[1][None] = 0.0
+            red[2][None] = 0.0
+            ti.loop_config(serialize=serial)
+            for v in range(n):
+                red[1][None] += ti.cast(r[v].dot(z[v]), ti.f64)
+                red[2][None] += ti.cast(r[v].dot(r[v]), ti.f64)
+            beta = ti.cast(0.0, ti.f64)
+            if cg[2] == 0.0:
+                if red[2][None] <= tol2 * cg[1]:
+                    cg[2] = 1.0
+                elif cg[0] > 0.0:
+                    beta = red[1][None] / cg[0]
+                    cg[0] = red[1][None]
+            ti.loop_config(serialize=serial)
+            for v in range(n):
+                p[v] = z[v] + ti.cast(beta, real) * p[v]
+
     @ti.kernel
     def trial(n: ti.i32, alpha: ti.f64, x0: Vf, dx: Vf, x: Vf):
         ti.loop_config(serialize=serial)
@@ -477,8 +571,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                     A[3 * v + r, 3 * v + c] += (1.0 - p) * D[v][r, c] + (p if r == c else 0.0)
 
     return dict(assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
-                galerkin_values=galerkin_values, matvec=matvec_k, pcg_start=pcg_start,
-                pcg_block=pcg_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
+                galerkin_values=galerkin_values, galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start,
+                pcg_block=pcg_block, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
 
 
@@ -490,6 +584,37 @@ def _slots(model) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(owners, minlength=model.num_vertices)
     ptr = np.concatenate([[0], np.cumsum(counts)])
     return ptr.astype(np.int32), order.astype(np.int32)
+
+
+class CoarseSpace:
+    """Taichi buffers of a cluster space for the two-level preconditioner of
+    :meth:`ClothKernels.pcg`: the cluster of each vertex (N,) (-1: pinned, not moved), the
+    member lists of the C clusters, and the inverse (3C, 3C) of the Galerkin matrix P^T H P
+    (set per Hessian with :meth:`set_inverse`)."""
+
+    def __init__(self, labels: np.ndarray):
+        labels = np.asarray(labels, np.int64)
+        self.C = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
+        if self.C < 1:
+            raise PicaError("two-level preconditioner: no free vertex to cluster")
+        real = runtime.real()
+        self.np_real = runtime.ensure().numpy_dtype
+        members = np.flatnonzero(labels >= 0)
+        members = members[np.argsort(labels[members], kind="stable")]
+        start = np.concatenate([[0], np.cumsum(np.bincount(labels[labels >= 0], minlength=self.C))])
+        self.cl = ti.ndarray(ti.i32, shape=len(labels))
+        self.cl.from_numpy(labels.astype(np.int32))
+        self.cstart = ti.ndarray(ti.i32, shape=self.C + 1)
+        self.cstart.from_numpy(start.astype(np.int32))
+        self.cmem = ti.ndarray(ti.i32, shape=len(members))
+        self.cmem.from_numpy(members.astype(np.int32))
+        self.Ainv = ti.ndarray(real, shape=(3 * self.C, 3 * self.C))
+        self.rc = ti.ndarray(real, shape=3 * self.C)
+        self.yc = ti.ndarray(real, shape=3 * self.C)
+
+    def set_inverse(self, Ainv: np.ndarray) -> None:
+        """The inverse (3C, 3C) of this Hessian's Galerkin matrix."""
+        self.Ainv.from_numpy(np.ascontiguousarray(Ainv, dtype=self.np_real))
 
 
 class ClothKernels:
@@ -654,21 +779,33 @@ class ClothKernels:
         self.apply_hessian(self.p, self.Ap)
         return self.Ap.to_numpy().astype(np.float64)
 
-    def pcg(self, max_iter: int, rel_tol: float) -> int:
+    def pcg(self, max_iter: int, rel_tol: float, coarse: "CoarseSpace | None" = None) -> int:
         """Solve H dx = -grad (both at the current x, after the gradient and Hessian kernels)
-        by block-Jacobi preconditioned CG; the result stays in ``self.dx``. Returns the
-        number of iterations used."""
+        by preconditioned CG; the result stays in ``self.dx``. The preconditioner is block
+        Jacobi, plus the cluster-space solve of ``coarse`` (its inverse set for this Hessian)
+        when given. Returns the number of iterations used."""
         red = self.k["red"]
-        self.k["pcg_start"](self.N, self.grad, self.Pinv, self.r, self.z, self.p, self.dx)
+        if coarse is None:
+            self.k["pcg_start"](self.N, self.grad, self.Pinv, self.r, self.z, self.p, self.dx)
+        else:
+            c = coarse
+            self.k["pcg2_start"](self.N, c.C, self.grad, self.Pinv, self.r, self.z, self.p, self.dx, c.cl, c.cstart,
+                                 c.cmem, c.Ainv, c.rc, c.yc)
         rz, rr0 = float(red[1][None]), float(red[2][None])
         if rr0 == 0.0:
             return 0
         self.cg.from_numpy(np.array([rz, rr0, 0.0, 0.0]))
         done = 0
         while done < max_iter:
-            self.k["pcg_block"](self.NS, self.H, self.N, rel_tol * rel_tol, self.spr, self.Hs, self.hin, self.hg,
-                                self.hc, self.pinned, self.vptr, self.vslot, self.slot_v, self.D, self.Pinv,
-                                self.p, self.Ap, self.dx, self.r, self.z, self.cg)
+            if coarse is None:
+                self.k["pcg_block"](self.NS, self.H, self.N, rel_tol * rel_tol, self.spr, self.Hs, self.hin, self.hg,
+                                    self.hc, self.pinned, self.vptr, self.vslot, self.slot_v, self.D, self.Pinv,
+                                    self.p, self.Ap, self.dx, self.r, self.z, self.cg)
+            else:
+                self.k["pcg2_block"](self.NS, self.H, self.N, c.C, rel_tol * rel_tol, self.spr, self.Hs, self.hin,
+                                     self.hg, self.hc, self.pinned, self.vptr, self.vslot, self.slot_v, self.D,
+                                     self.Pinv, self.p, self.Ap, self.dx, self.r, self.z, self.cg, c.cl, c.cstart,
+                                     c.cmem, c.Ainv, c.rc, c.yc)
             done += CG_BLOCK
             if self.cg[2] != 0.0:
                 break

@@ -11,7 +11,8 @@ from pica_ti.errors import MeshError, MotionError, SceneError
 from pica_ti.sim.scene import SCENE_DIR, load_scene
 
 ROOT = Path(__file__).resolve().parent.parent
-SHIPPED = sorted(SCENE_DIR.glob("*.yaml")) + sorted((SCENE_DIR / "hard").glob("*.yaml"))
+SHIPPED = (sorted(SCENE_DIR.glob("*.yaml")) + sorted((SCENE_DIR / "hard").glob("*.yaml"))
+           + sorted((SCENE_DIR / "heldout").glob("*.yaml")))
 
 
 def check_declared(path, build_garments=False):

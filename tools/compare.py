@@ -2,6 +2,7 @@
 """Neural-vs-classical comparison runner: speed against error (see pica_ti/bench/compare.py).
 
     python tools/compare.py --scene scenes/default.yaml [--scene S2 ...] --out DIR
+    python tools/compare.py --suite heldout --out DIR    # the scenes the GNN never trains on
 
 Writes DIR/report.json ({scene: {method: metrics}}), DIR/report.md and
 DIR/speed_vs_error.png. Each finished scene is kept in DIR/scenes/NAME.json, so an
@@ -27,7 +28,10 @@ def main(argv=None) -> int:
     from pica_ti.sim.scene import load_scene
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scene", action="append", required=True, help="scene file (repeatable)")
+    ap.add_argument("--scene", action="append", default=[], help="scene file (repeatable)")
+    ap.add_argument("--suite", choices=("heldout",), default=None,
+                    help="add a suite's scenes: heldout = pica_ti/scenes/heldout, the scenes the neural stepper "
+                         "never trains on (pica_ti/nn/split.py)")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--methods", default=",".join(DEFAULT_METHODS),
                     help=f"comma-separated, from: {', '.join(METHODS)} (reference is always run)")
@@ -46,7 +50,14 @@ def main(argv=None) -> int:
             raise PicaError(f"--frames must be >= 3, got {a.frames}")
         if a.states < 1:
             raise PicaError(f"--states must be >= 1, got {a.states}")
-        scenes = [load_scene(s) for s in a.scene]  # validate every scene before any work
+        files = list(a.scene)
+        if a.suite == "heldout":
+            from pica_ti.nn.split import heldout_scenes
+
+            files += [str(p) for p in heldout_scenes()]
+        if not files:
+            raise PicaError("give --scene FILE (repeatable) or --suite heldout")
+        scenes = [load_scene(s) for s in files]  # validate every scene before any work
         named = {}
         for sc in scenes:
             if sc.name in named:

@@ -36,6 +36,7 @@ from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 from pica_ti.io import atomic_path, atomic_write_text
 from pica_ti.cloth.material import Material
 from pica_ti.nn import features as F
+from pica_ti.nn import split
 from pica_ti.nn.distributed import SINGLE, Ranks, all_sum, any_rank, barrier, broadcast_parameters, sum_gradients
 
 
@@ -94,6 +95,7 @@ class TrainConfig:
             raise PicaError(f"train: motion_jitter must be in [0, 1), got {self.motion_jitter!r}")
         if self.loss not in ("energy", "cycle"):
             raise PicaError(f"train: loss must be 'energy' or 'cycle', got {self.loss!r}")
+        split.check_training_motions(self.motions)
         if not isinstance(self.batch, int) or self.batch < 1:
             raise PicaError(f"train: batch must be a positive integer (samples per iteration), got {self.batch!r}")
 
@@ -202,7 +204,17 @@ def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
             out["params"] = sample_motion_params(rng, out["motion"], cfg.motion_jitter)
         return out
 
-    return [spec(cfg.motions) for _ in range(cfg.sequences)], [spec(cfg.val_motions, True) for _ in range(cfg.val_sequences)]
+    def training_spec():
+        # a draw near the held-out suite along any axis is drawn again (pica_ti/nn/split.py);
+        # the default pool never comes near it, so its draws are unchanged
+        for _ in range(1000):
+            s = spec(cfg.motions)
+            if not split.conflicts(s):
+                return s
+        raise PicaError(f"train: 1000 draws in a row came near the held-out suite ({split.conflicts(s)[0]}); "
+                        f"widen the training ranges away from it")
+
+    return [training_spec() for _ in range(cfg.sequences)], [spec(cfg.val_motions, True) for _ in range(cfg.val_sequences)]
 
 
 def _load_sequence(path: Path) -> "Sequence | None":

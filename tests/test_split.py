@@ -1,0 +1,88 @@
+"""The neural stepper's train/held-out split (pica_ti/nn/split.py): the training pool never
+comes near a held-out scene along any axis, and the check is the one pool_specs applies."""
+import json
+import math
+from dataclasses import asdict
+
+import pytest
+
+from pica_ti.cloth.material import Material
+from pica_ti.errors import PicaError
+from pica_ti.nn import split
+from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
+from pica_ti.nn.train import TrainConfig, pool_specs
+
+
+def test_the_heldout_suite_is_unseen_along_every_axis_by_the_default_pool():
+    cases = split.heldout_cases()
+    assert len({c.name for c in cases}) >= 3
+    # at least three bodies, spanning gender, weight and height
+    for k in ("gender", "weight", "height"):
+        assert max(c.phenotype[k] for c in cases) - min(c.phenotype[k] for c in cases) >= 0.3, k
+    train, _ = pool_specs(TrainConfig())
+    saved = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["summary"]["pool"]
+    keys = ("template", "edge_length", "motion", "speed", "material", "params")
+    # the split changed no draw of the default pool: the committed network's pool is this one
+    assert [{k: s.get(k) for k in keys} for s in train] == [{k: s.get(k) for k in keys} for s in saved]
+    assert not [s for s in train if split.conflicts(s)]
+    for c in cases:
+        # each case's tempo lies outside what the default pool reached for its motion
+        seen = [split.tempo(s["motion"], s["speed"], s.get("params")) for s in train if s["motion"] == c.motion]
+        assert all(abs(math.log(t / c.tempo)) >= split.TEMPO_BAND for t in seen), c.name
+
+
+def test_each_axis_of_a_heldout_scene_is_refused():
+    c = next(x for x in split.heldout_cases() if x.motion == "squat")
+    base = {"template": "skirt", "edge_length": 0.03, "motion": "walk", "speed": 1.0, "material": asdict(Material())}
+    assert split.conflicts(base) == []
+    assert any("motion near" in w for w in split.conflicts(dict(base, motion="squat", speed=c.tempo * 1.05)))
+    # a jittered period reaches the same tempo at speed 1: still refused
+    period = 2.5 / c.tempo
+    assert any("motion near" in w for w in split.conflicts(dict(base, motion="squat", params={"period": period})))
+    assert split.conflicts(dict(base, motion="squat", speed=c.tempo * 1.15)) == []
+    assert any("held out" in w for w in split.conflicts(dict(base, motion="run")))
+    near = {k: v * 1.1 for k, v in c.material.items()}
+    assert any("material near" in w for w in split.conflicts(dict(base, material=dict(base["material"], **near))))
+    off = dict(near, bending=c.material["bending"] * 1.3)
+    assert split.conflicts(dict(base, material=dict(base["material"], **off))) == []
+    gp = {k: v for k, v in c.params.items() if k != "edge_length"}
+    spec = dict(base, template=c.template, edge_length=c.params["edge_length"], garment_params=gp)
+    assert any("garment near" in w for w in split.conflicts(spec))
+    assert any("body near" in w for w in split.conflicts(base, phenotype=dict(c.phenotype, age=c.phenotype["age"] + 0.05)))
+
+
+def test_training_refuses_to_sample_the_heldout_suite(monkeypatch):
+    c = next(x for x in split.heldout_cases() if x.motion == "squat")
+    wide = TrainConfig(motions=("squat",), speed_range=(0.8 * c.tempo, 1.25 * c.tempo), motion_jitter=0.0,
+                       sequences=40, val_sequences=0)
+    specs, _ = pool_specs(wide)
+    assert not [s for s in specs if split.conflicts(s)]
+    # the test can fail: without the split, the same ranges draw held-out tempos
+    monkeypatch.setattr(split, "conflicts", lambda spec, phenotype=None: [])
+    unchecked, _ = pool_specs(wide)
+    monkeypatch.undo()
+    assert [s for s in unchecked if split.conflicts(s)]
+    with pytest.raises(PicaError, match="came near the held-out suite"):
+        pool_specs(TrainConfig(motions=("squat",), speed_range=(0.97 * c.tempo, 1.03 * c.tempo), motion_jitter=0.0))
+    with pytest.raises(PicaError, match="run are held out for evaluation"):
+        TrainConfig(motions=("walk", "run")).check()
+
+
+def test_compare_suite_heldout_adds_the_heldout_scenes(tmp_path, capsys):
+    """tools/compare.py --suite heldout expands to the suite's files (seen through the
+    duplicate-name refusal, before any simulation) and needs a scene or a suite."""
+    import shutil
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    import compare
+
+    first = split.heldout_scenes()[0]
+    copy = tmp_path / "copy.yaml"
+    shutil.copy(first, copy)
+    assert compare.main(["--suite", "heldout", "--scene", str(copy), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "both named" in err and first.name in err
+    assert compare.main(["--out", str(tmp_path / "out2")]) == 2
+    assert "--suite heldout" in capsys.readouterr().err

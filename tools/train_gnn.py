@@ -31,6 +31,10 @@ from pica_ti.nn.distributed import SINGLE, init_from_env, shutdown  # noqa: E402
 from pica_ti.nn.train import TrainConfig, train  # noqa: E402
 
 
+#: what --finetune changes unless the options say otherwise: start from the shipped weights,
+#: no collision ramp (they already respect the body), a gentler learning rate, a small pool
+FINETUNE_DEFAULTS = dict(lr=2e-4, lr_final=5e-5, collision_w0=1.0, sequences=6, val_sequences=1, iterations=1500)
+
 FIELDS = ("iterations", "minutes", "seed", "latent", "steps", "levels", "sequences", "frames", "lr", "max_rollout",
           "motion_jitter", "lr_final", "collision_w0", "init", "loss", "correct_clusters", "correct_smooth",
           "correct_sweeps", "threads", "batch")
@@ -60,8 +64,12 @@ def config_from_file(path: str) -> dict:
 def main(argv=None) -> int:
     d = TrainConfig()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="pica_ti/nn/weights", help="output folder")
-    ap.add_argument("--name", default="gnn_small_jitter", help="file stem of the outputs (default: the committed default's)")
+    ap.add_argument("--out", default=None, help="output folder (default pica_ti/nn/weights; out/finetune with --finetune)")
+    ap.add_argument("--name", default=None,
+                    help="file stem of the outputs (default: the committed default's; gnn_finetuned_SCENE with --finetune)")
+    ap.add_argument("--finetune", default=None, metavar="SCENE",
+                    help="adapt the shipped network to this scene's garment, body and material (self-supervised "
+                         "on the same energy; the scene's own motion is held out and validates); pair with --minutes")
     ap.add_argument("--pool", default="out/gnn_pool", help="folder caching the classical rollouts")
     ap.add_argument("--config", default=None,
                     help="start from the settings of this JSON (a run's NAME.json, or an object of TrainConfig "
@@ -96,6 +104,16 @@ def main(argv=None) -> int:
     ranks = SINGLE
     try:
         fields = config_from_file(a.config) if a.config else {}
+        if a.finetune:
+            from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
+            from pica_ti.sim.scene import load_scene
+
+            stem = load_scene(a.finetune).name
+            fields = {**FINETUNE_DEFAULTS, "init": str(DEFAULT_CHECKPOINT), **fields, "finetune": a.finetune}
+            a.out = a.out or "out/finetune"
+            a.name = a.name or f"gnn_finetuned_{stem}"
+        a.out = a.out or "pica_ti/nn/weights"
+        a.name = a.name or "gnn_small_jitter"
         fields.update({k: getattr(a, k) for k in FIELDS if getattr(a, k) is not None})
         cfg = TrainConfig(**fields)
         cfg.check()

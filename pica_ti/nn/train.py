@@ -88,6 +88,10 @@ class TrainConfig:
     correct_clusters: int = 128
     correct_smooth: int = 3
     correct_sweeps: int = 2
+    # per-garment fine-tuning: the pool is this scene's garment, body and material moving
+    # through ``motions`` (never the scene's own motion, which validates); None: the
+    # general pool over templates, edges and materials
+    finetune: str | None = None
 
     def check(self) -> None:
         """PicaError naming the setting that is out of its range."""
@@ -149,11 +153,14 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
     from pica_ti.sim.rollout import prepare, rollout
     from pica_ti.sim.scene import GarmentSpec
 
-    sc = _default_scene(cfg)
-    mat = Material(**spec["material"])
-    g = GarmentSpec(name=spec["template"], template=spec["template"], params={"edge_length": spec["edge_length"]},
-                    mesh=None, pins="top", edge_length=None, material=mat, where=f"pool {spec['template']}")
-    sc.garments = [g]
+    if spec.get("finetune"):
+        sc = finetune_scene(cfg)
+    else:
+        sc = _default_scene(cfg)
+        mat = Material(**spec["material"])
+        g = GarmentSpec(name=spec["template"], template=spec["template"], params={"edge_length": spec["edge_length"]},
+                        mesh=None, pins="top", edge_length=None, material=mat, where=f"pool {spec['template']}")
+        sc.garments = [g]
     sc.motion = {"name": spec["motion"], "speed": spec["speed"], "params": dict(spec.get("params", {})),
                  "file": None}
     sc.frames = cfg.frames
@@ -189,11 +196,54 @@ def sample_motion_params(rng: np.random.Generator, motion: str, jitter: float) -
     return out
 
 
+def finetune_scene(cfg: TrainConfig):
+    """The fine-tuning scene of ``cfg.finetune``, loaded, with its one simulated garment
+    (PicaError naming the scene otherwise)."""
+    from pica_ti.sim.scene import load_scene
+
+    sc = load_scene(cfg.finetune)
+    if len(sc.garments) != 1:
+        raise PicaError(f"--finetune {cfg.finetune}: fine-tuning adapts the network to one garment; this scene has "
+                        f"{len(sc.garments)} (write a scene with the one garment to tune for)")
+    sc.fps = cfg.fps
+    return sc
+
+
+def finetune_specs(cfg: TrainConfig, rng: np.random.Generator) -> tuple[list, list]:
+    """Pool specs of a fine-tune: the scene's garment through the training motions at
+    jittered speeds and parameters (never near the scene's own motion at its tempo, nor a
+    held-out motion); the validation sequence is the scene's own motion."""
+    sc = finetune_scene(cfg)
+    g = sc.garments[0]
+    own = sc.motion["name"]
+    own_tempo = split.tempo(own, sc.motion.get("speed", 1.0), sc.motion.get("params"))
+    base = {"finetune": True, "template": g.template or "mesh", "edge_length": float(g.params.get("edge_length", 0.0)),
+            "material": asdict(g.material), "scene": sc.name}
+
+    def draw():
+        for _ in range(1000):
+            m = str(rng.choice(cfg.motions))
+            out = dict(base, motion=m, speed=float(rng.uniform(*cfg.speed_range)))
+            if cfg.motion_jitter:
+                out["params"] = sample_motion_params(rng, m, cfg.motion_jitter)
+            t = split.tempo(m, out["speed"], out.get("params"))
+            if m not in split.HELDOUT_MOTIONS and not (m == own and abs(math.log(t / own_tempo)) < split.TEMPO_BAND):
+                return out
+        raise PicaError(f"--finetune {cfg.finetune}: every draw came near the scene's own motion {own!r}; "
+                        f"add other motions to train on")
+
+    val = [dict(base, motion=own, speed=float(sc.motion.get("speed", 1.0)), params=dict(sc.motion.get("params", {})))
+           for _ in range(cfg.val_sequences)]
+    return [draw() for _ in range(cfg.sequences)], val
+
+
 def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
     """The (training, validation) sequence specs, drawn from the seed (validation motions
     keep their default parameters and material)."""
     cfg.check()
     rng = np.random.default_rng(cfg.seed)
+    if cfg.finetune:
+        return finetune_specs(cfg, rng)
 
     def spec(motions, default=False):
         m = Material() if default else sample_material(rng)
@@ -239,10 +289,13 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True, ranks: R
 
     def cached(kind, i, s):
         key = f"{kind}_{i:03d}_{s['template']}_{s['motion']}_{s['edge_length']:.3f}_{cfg.frames}.pkl"
+        if s.get("finetune"):  # one pool folder may serve several fine-tunes
+            key = f"ft-{s['scene']}_{key}"
         path = pool_dir / key
         seq = _load_sequence(path) if path.is_file() else None
         if seq is not None and (seq.spec.get("material") != s["material"]
-                                or seq.spec.get("params", {}) != s.get("params", {})):
+                                or seq.spec.get("params", {}) != s.get("params", {})
+                                or seq.spec.get("speed") != s.get("speed")):
             seq = None
         return path, seq
 
@@ -314,6 +367,8 @@ class Trainer:
         return min(self.cfg.max_rollout, 1 + (it * 2 * self.cfg.max_rollout) // max(self.cfg.iterations, 1))
 
     def lr(self, it: int) -> float:
+        if self.cfg.lr <= 0.0 or self.cfg.lr_final <= 0.0:
+            return self.cfg.lr if self.cfg.lr <= 0.0 else self.cfg.lr * (1 - it / max(self.cfg.iterations, 1))
         f = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (self.cfg.lr_final / self.cfg.lr) ** f
 

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from pica_ti.bench.methods import BENCH_DEFAULT, METHODS, REFERENCE, make_method
 from pica_ti.cloth.material import Material
+from pica_ti.errors import PicaError
 from pica_ti.sim.rollout import Rollout, Setup, prepare, rollout
 from pica_ti.sim.scene import GarmentSpec, Scene
 
@@ -41,17 +42,25 @@ def chosen_methods(settings: list[str] | None) -> list[str]:
             if not settings or any(k.startswith(p) or METHODS[k].label.startswith(p) for p in settings)]
 
 
-def run_cloth_benchmark(quick: bool = False, sizes: list[str] | None = None, settings: list[str] | None = None) -> dict:
+def run_cloth_benchmark(quick: bool = False, sizes: list[str] | None = None, settings: list[str] | None = None,
+                        frames: int | None = None, setups: dict | None = None) -> dict:
     """Speed against error of every benchmark method (or those whose name or label starts with
-    one of ``settings``); returns a JSON-able dict."""
+    one of ``settings``); returns a JSON-able dict. ``frames`` (>= 4, default 16 quick, else
+    31) shortens or lengthens every rollout (e.g. a device check's time budget); ``setups``:
+    size -> a :func:`skirt_walk_setup` of ``frames`` frames made before (e.g. saved where the
+    body model is installed), used instead of building one."""
     chosen = chosen_methods(settings)
     fps = 30.0
-    frames = 16 if quick else 31  # frame 30 is one second in
+    frames = frames if frames is not None else (16 if quick else 31)  # frame 30 is one second in
+    if frames < 4:  # the one-frame errors start from reference frame 2
+        raise PicaError(f"frames must be >= 4, got {frames}")
     sizes = sizes or (["1k", "5k"] if quick else list(SIZES))
     out = {"scene": "skirt on walking Anny body (notoes_collapse10pc), dt = 1/30 s", "frames": frames,
            "reference": REFERENCE, "rows": []}
     for size in sizes:
-        setup = skirt_walk_setup(SIZES[size], frames, fps)
+        setup = (setups or {}).get(size) or skirt_walk_setup(SIZES[size], frames, fps)
+        if setup.num_frames != frames:
+            raise PicaError(f"the {size} setup has {setup.num_frames} frames, the benchmark runs {frames}")
         m = setup.models[0]
         bar = tqdm(total=(frames - 1) * (len(chosen) + 1), desc=f"cloth {size} ({m.num_vertices} verts)")
         tick = lambda t, states: bar.update(1) if t else None  # noqa: E731

@@ -13,12 +13,16 @@ import os
 import platform
 import statistics
 import time
+from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
 
 TARGET_FWDBWD_MS = 100.0   # 256x256, 50k mesh-aligned Gaussians, forward + backward
 TARGET_SPEEDUP = 20.0
+#: the target row: image width = height (pixels) and Gaussian count
+TARGET_SIZE, TARGET_GAUSSIANS = 256, 50_000
 
 
 def _scene_mesh():
@@ -96,6 +100,151 @@ def _best(ts) -> float:
     return min(t[0] for t in ts)
 
 
+@dataclass
+class SplatCase:
+    """One benchmark case: the default scene's mesh-aligned Gaussians seen by its front camera
+    resized to ``size`` x ``size`` pixels, in the runtime precision.
+
+    leaves: the render inputs as leaf tensors (gradients collect there), in
+    :data:`LEAF_NAMES` order: means (N,3) m, scales (N,3) m, rotmats (N,3,3), opacity logits
+    (N,), colours (N,3), labels (N,) (1 clothing, 0 body); weights: the fixed random loss
+    weights per output (colour (1,H,W,3), alpha, label, depth (1,H,W)); V (V,3) m, F (F,3),
+    layout and params: the mesh the Gaussians sit on, for the mesh-to-image timing."""
+
+    gaussians: int
+    size: int
+    cam: object
+    leaves: list
+    weights: dict
+    V: torch.Tensor
+    F: torch.Tensor
+    layout: object
+    params: dict
+
+    def forward(self, fn=None, **kw):
+        """Render the leaves (``fn``: :func:`pica_ti.splat.render.render` unless given, e.g.
+        the reference); a RenderOutput with (1,H,W[,3]) images."""
+        from pica_ti.splat.render import render
+
+        x = self.leaves
+        return (fn or render)(x[0], x[1], x[3], x[4], self.cam, rotmats=x[2], labels=x[5], **kw)
+
+    def loss(self, out) -> torch.Tensor:
+        """The scalar the backward differentiates: the weighted sum of every output image."""
+        return sum((getattr(out, k) * w).sum() for k, w in self.weights.items())
+
+    def forward_backward(self, fn=None, **kw) -> None:
+        """Forward, then backward into the leaves' ``.grad`` (cleared first)."""
+        for x in self.leaves:
+            x.grad = None
+        self.loss(self.forward(fn, **kw)).backward()
+
+    def mesh_forward_backward(self) -> None:
+        """Mesh vertices -> Gaussians -> image -> loss -> gradient of the vertices (torch CPU
+        for the mesh part, the kernels for the splatting)."""
+        from pica_ti.splat.gaussians import mesh_gaussians
+        from pica_ti.splat.render import render
+
+        Vl = self.V.clone().requires_grad_(True)
+        mm, ss, rr = mesh_gaussians(Vl, self.F, self.layout, self.params["s2"], self.params["s3"])
+        x = self.leaves
+        self.loss(render(mm, ss, x[3].detach(), x[4].detach(), self.cam, rotmats=rr, labels=x[5].detach())).backward()
+
+
+#: the names of :attr:`SplatCase.leaves`, in order
+LEAF_NAMES = ("means", "scales", "rotmats", "opacity_logits", "colours", "labels")
+
+
+@lru_cache(maxsize=2)
+def _mesh(fine: bool):
+    if not fine:
+        return _scene_mesh()
+    v, f, p, cam = _mesh(False)
+    return (*_subdivide(v, f, p), cam)
+
+
+def case_mesh(gaussians: int):
+    """The mesh a case of ``gaussians`` Gaussians sits on: the default scene's rest pose
+    (vertices (V,3) m, faces (F,3), face part (F,): 0 body, 1.. garments) and front camera,
+    subdivided once (each face -> 4) where more than 13 Gaussians a face would be needed."""
+    return _mesh(gaussians > 13 * len(_mesh(False)[1]))
+
+
+def splat_case(gaussians: int, size: int, mesh=None) -> SplatCase:
+    """The benchmark's case of ``gaussians`` Gaussians at ``size`` x ``size`` pixels on
+    ``mesh`` (default :func:`case_mesh`; e.g. a saved copy where the body model is not
+    installed); the same numbers in every process (fixed seeds, made by torch on the CPU)."""
+    from pica_ti import runtime
+    from pica_ti.splat.gaussians import MeshGaussians, mesh_gaussians
+
+    dt = runtime.ensure().torch_dtype
+    v, f, part, cam0 = mesh if mesh is not None else case_mesh(gaussians)
+    lay = MeshGaussians.build(_k_per_face(len(f), gaussians))
+    prm = {k: x.to(dt) for k, x in lay.init_params(torch.float64).items()}
+    V = torch.as_tensor(v, dtype=dt)
+    F = torch.as_tensor(f)
+    with torch.no_grad():
+        means, scales, rot = mesh_gaussians(V, F, lay, prm["s2"], prm["s3"])
+    g = torch.Generator().manual_seed(0)
+    colours = torch.rand(gaussians, 3, generator=g, dtype=dt)
+    logits = torch.full((gaussians,), 2.0, dtype=dt)
+    labels = torch.as_tensor((part[lay.face.numpy()] > 0).astype(np.float64), dtype=dt)
+    w = {k: torch.rand(s, generator=g, dtype=dt) for k, s in
+         (("colour", (1, size, size, 3)), ("alpha", (1, size, size)), ("label", (1, size, size)),
+          ("depth", (1, size, size)))}
+    leaves = [x.clone().requires_grad_(True) for x in (means, scales, rot, logits, colours, labels)]
+    return SplatCase(gaussians, size, _resized(cam0, size), leaves, w, V, F, lay, prm)
+
+
+def time_splat_case(case: SplatCase, reps: int, reference: bool = True) -> dict:
+    """The benchmark's row of ``case`` (see :func:`run_splat_benchmark` for the fields; times
+    in ms); ``reference``: also time the torch reference and the speed-ups over it."""
+    from pica_ti.splat.reference import render_reference
+
+    out = case.forward()
+    case.forward_backward()
+    case.mesh_forward_backward()                                        # warm-up: compile
+    t_f = _times(case.forward, reps)
+    t_fb = _times(case.forward_backward, reps)
+    t_mesh = _times(case.mesh_forward_backward, reps)
+    blended = int(out.blended.sum())
+    row = {
+        "width": case.size, "height": case.size, "gaussians": case.gaussians, "faces": int(len(case.F)),
+        "visible_pixels": int((out.alpha > 0).sum()),
+        "pairs_blended": blended,
+        "forward_ms": _stat(t_f), "forward_backward_ms": _stat(t_fb),
+        "mesh_forward_backward_ms": _stat(t_mesh),
+        "pairs_blended_per_s": round(blended / (_best(t_f) * 1e-3), 1),
+    }
+    if reference:
+        case.forward_backward(render_reference, tile_cull=True)  # warm-up (the first call is much slower)
+        ref_f = _best(_times(lambda: case.forward(render_reference, tile_cull=True), 1))
+        ref_fb = _best(_times(lambda: case.forward_backward(render_reference, tile_cull=True), 1))
+        row.update({
+            "reference_forward_ms": round(ref_f, 1),
+            "reference_forward_backward_ms": round(ref_fb, 1),
+            "speedup_forward": round(ref_f / _best(t_f), 1),
+            "speedup_forward_backward": round(ref_fb / _best(t_fb), 1),
+        })
+    return row
+
+
+def target_summary(row: dict) -> dict:
+    """The target verdict of the target row (:data:`TARGET_SIZE`, :data:`TARGET_GAUSSIANS`):
+    its forward+backward ms against :data:`TARGET_FWDBWD_MS`, and its speed-up against
+    :data:`TARGET_SPEEDUP` where the row timed the reference."""
+    out = {
+        "case": f"{TARGET_SIZE}x{TARGET_SIZE}, {TARGET_GAUSSIANS // 1000}k mesh-aligned Gaussians, forward+backward",
+        "forward_backward_ms": row["forward_backward_ms"]["min"],
+        "limit_ms": TARGET_FWDBWD_MS,
+        "met_time": row["forward_backward_ms"]["min"] <= TARGET_FWDBWD_MS,
+    }
+    if "speedup_forward_backward" in row:
+        out.update(speedup_forward_backward=row["speedup_forward_backward"], min_speedup=TARGET_SPEEDUP,
+                   met_speedup=row["speedup_forward_backward"] >= TARGET_SPEEDUP)
+    return out
+
+
 def run_splat_benchmark(quick: bool) -> dict:
     """Benchmark the splatting kernels; returns a JSON-serialisable dict.
 
@@ -107,84 +256,14 @@ def run_splat_benchmark(quick: bool) -> dict:
     "cpu_ms_of_min" the process CPU time (all threads) of the fastest call. The load average
     at the start and end is recorded, since other work on the machine slows every number."""
     from pica_ti import runtime
-    from pica_ti.splat.gaussians import MeshGaussians, mesh_gaussians
-    from pica_ti.splat.render import render
-    from pica_ti.splat.reference import render_reference
 
     cfg = runtime.ensure()
     load0 = _load()
-    dt = cfg.torch_dtype
     sizes = [256] if quick else [256, 512]
     counts = [10_000, 50_000] if quick else [10_000, 50_000, 200_000]
     reps = 3 if quick else 7
-    v0, f0, p0, cam0 = _scene_mesh()
-    meshes = {False: (v0, f0, p0)}
-    cases = []
-    for n in counts:
-        fine = n > 13 * len(f0)
-        if fine not in meshes:
-            meshes[fine] = _subdivide(v0, f0, p0)
-        v, f, part = meshes[fine]
-        lay = MeshGaussians.build(_k_per_face(len(f), n))
-        prm = {k: x.to(dt) for k, x in lay.init_params(torch.float64).items()}
-        V = torch.as_tensor(v, dtype=dt)
-        F = torch.as_tensor(f)
-        with torch.no_grad():
-            means, scales, rot = mesh_gaussians(V, F, lay, prm["s2"], prm["s3"])
-        g = torch.Generator().manual_seed(0)
-        colours = torch.rand(n, 3, generator=g, dtype=dt)
-        logits = torch.full((n,), 2.0, dtype=dt)
-        labels = torch.as_tensor((part[lay.face.numpy()] > 0).astype(np.float64), dtype=dt)
-        for size in sizes:
-            cam = _resized(cam0, size)
-            w = {k: torch.rand(s, generator=g, dtype=dt) for k, s in
-                 (("colour", (1, size, size, 3)), ("alpha", (1, size, size)), ("label", (1, size, size)),
-                  ("depth", (1, size, size)))}
-
-            def loss_of(o):
-                return sum((getattr(o, k) * w[k]).sum() for k in w)
-
-            leaves = [x.clone().requires_grad_(True) for x in (means, scales, rot, logits, colours, labels)]
-
-            def fwd(fn=render, **kw):
-                return fn(leaves[0], leaves[1], leaves[3], leaves[4], cam, rotmats=leaves[2], labels=leaves[5], **kw)
-
-            def fwdbwd(fn=render, **kw):
-                for x in leaves:
-                    x.grad = None
-                loss_of(fwd(fn, **kw)).backward()
-
-            Vl = V.clone().requires_grad_(True)
-
-            def mesh_fwdbwd():
-                Vl.grad = None
-                mm, ss, rr = mesh_gaussians(Vl, F, lay, prm["s2"], prm["s3"])
-                loss_of(render(mm, ss, logits, colours, cam, rotmats=rr, labels=labels)).backward()
-
-            out = fwd()
-            fwdbwd()
-            mesh_fwdbwd()                                                   # warm-up: compile
-            t_f = _times(fwd, reps)
-            t_fb = _times(fwdbwd, reps)
-            t_mesh = _times(mesh_fwdbwd, reps)
-            blended = int(out.blended.sum())
-            fwdbwd(render_reference, tile_cull=True)        # warm-up (the first call is much slower)
-            ref_f = _best(_times(lambda: fwd(render_reference, tile_cull=True), 1))
-            ref_fb = _best(_times(lambda: fwdbwd(render_reference, tile_cull=True), 1))
-            case = {
-                "width": size, "height": size, "gaussians": n, "faces": int(len(f)),
-                "visible_pixels": int((out.alpha > 0).sum()),
-                "pairs_blended": blended,
-                "forward_ms": _stat(t_f), "forward_backward_ms": _stat(t_fb),
-                "mesh_forward_backward_ms": _stat(t_mesh),
-                "pairs_blended_per_s": round(blended / (_best(t_f) * 1e-3), 1),
-                "reference_forward_ms": round(ref_f, 1),
-                "reference_forward_backward_ms": round(ref_fb, 1),
-                "speedup_forward": round(ref_f / _best(t_f), 1),
-                "speedup_forward_backward": round(ref_fb / _best(t_fb), 1),
-            }
-            cases.append(case)
-    tgt = next(c for c in cases if c["width"] == 256 and c["gaussians"] == 50_000)
+    cases = [time_splat_case(splat_case(n, size), reps) for n in counts for size in sizes]
+    tgt = next(c for c in cases if c["width"] == TARGET_SIZE and c["gaussians"] == TARGET_GAUSSIANS)
     return {
         "machine": {"cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
                     "torch_threads": torch.get_num_threads(), "taichi_arch": cfg.arch,
@@ -194,15 +273,7 @@ def run_splat_benchmark(quick: bool) -> dict:
         "reference": "pica_ti.splat.reference.render_reference(tile_cull=True), torch autograd backward",
         "scene": "default scene body + skirt, rest pose, front camera (3 m, 45 deg)",
         "cases": cases,
-        "target": {
-            "case": "256x256, 50k mesh-aligned Gaussians, forward+backward",
-            "forward_backward_ms": tgt["forward_backward_ms"]["min"],
-            "limit_ms": TARGET_FWDBWD_MS,
-            "met_time": tgt["forward_backward_ms"]["min"] <= TARGET_FWDBWD_MS,
-            "speedup_forward_backward": tgt["speedup_forward_backward"],
-            "min_speedup": TARGET_SPEEDUP,
-            "met_speedup": tgt["speedup_forward_backward"] >= TARGET_SPEEDUP,
-        },
+        "target": target_summary(tgt),
     }
 
 

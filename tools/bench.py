@@ -64,7 +64,9 @@ def main(argv=None) -> int:
         atomic_write_json(args.out, result)
         rows = [{k: (" / ".join(f"{x:.2f}" for x in v) if isinstance(v, list) else v) for k, v in r.items()}
                 for r in result["newton"]["rows"]]  # [mean, max] pairs as "mean / max"
-        print(table(rows, ["size", "vertices", "setting", "ms_per_frame", "fps", "self_step_err_mm",
+        for r in rows:  # vertices advanced one frame per second, the unit other CPU solvers publish
+            r.setdefault("vertex_steps_per_s", r["vertices"] / (r["ms_per_frame"] / 1000.0) if r["ms_per_frame"] else 0.0)
+        print(table(rows, ["size", "vertices", "setting", "ms_per_frame", "fps", "vertex_steps_per_s", "self_step_err_mm",
                            "self_rollout_err_05s_mm", "ref_step_err_mm", "ref_rollout_err_05s_mm",
                            "ref_rollout_err_1s_mm", "stretch_max", "any_nan"]))
         print(f"-> {args.out}")
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
         result["cloth"] = run_cloth_benchmark(quick=args.quick, sizes=sizes, settings=settings)
         atomic_write_json(args.out, result)  # keep what is done if the splat part is interrupted
         print(table(result["cloth"]["rows"], ["size", "vertices", "setting", "ms_per_frame", "fps",
-                                              "step_err_mean_mm", "step_err_max_mm", "rollout_err_mean_mm",
+                                              "vertex_steps_per_s", "step_err_mean_mm", "step_err_max_mm", "rollout_err_mean_mm",
                                               "rollout_err_max_mm", "penetration_fraction_max", "stretch_max"]))
     if args.only in (None, "splat"):
         try:

@@ -91,6 +91,9 @@ def _row(size, setup: Setup, label: str, roll: Rollout, ref: Rollout, step_errs,
     rollerr = np.linalg.norm(x[-1] - xr[-1], axis=1)
     row = {"size": size, "vertices": int(m.num_vertices), "setting": label,
            "ms_per_frame": float(1000 * t.mean()), "fps": float(1.0 / t.mean()),
+           # vertices advanced by one frame (dt = 1/30 s, whatever the substeps) per second: the
+           # unit other CPU solvers publish (OGC: about 1.2M on a CPU at 246k vertices)
+           "vertex_steps_per_s": float(m.num_vertices / t.mean()),
            "rollout_err_mean_mm": float(1000 * rollerr.mean()), "rollout_err_max_mm": float(1000 * rollerr.max()),
            "penetration_fraction_max": float(max(f["penetration_fraction"] for f in per_frame)),
            "stretch_max": float(max(_stretch(m, xt) for xt in x)),

@@ -96,7 +96,9 @@ def compare_scene(scene, methods=COMPARE_DEFAULT, frames: int | None = None, sta
     for name in methods:
         r, m = rolls[name]
         last = {g: np.linalg.norm(r.x[g][-1] - ref.x[g][-1], axis=1).mean() * 1000.0 for g in r.x}
+        verts = sum(g.num_vertices for g in setup.models)
         report[name] = {"ms_per_frame": m["ms_per_frame"], "rollout_err_mm": float(np.mean(list(last.values()))),
+                        "vertex_steps_per_s": float(verts / (m["ms_per_frame"] / 1000.0)) if m["ms_per_frame"] else 0.0,
                         "rollout_seconds": (n - 1) / scene.fps,
                         "penetration_fraction_max": m["penetration_fraction_max"], "stretch_max": m["stretch_max"],
                         "any_nan": m["any_nan"], "max_speed": m["max_speed"],
@@ -145,8 +147,8 @@ def report_markdown(reports: dict, machine: str) -> str:
              "left undone. `limits`: the rollout keeps penetration under 1% and stretch under 1.5. "
              "`behind`: the classical settings at least as fast and as accurate (one-step mean error); in "
              "parentheses those whose own rollouts fail the limits; none: on or beyond the classical front.", ""]
-    cols = ("ms_per_frame", "step_err_mean_mm", "step_err_max_mm", "energy_gap", "rollout_err_mm",
-            "penetration_fraction_max", "stretch_max", "any_nan")
+    cols = ("ms_per_frame", "vertex_steps_per_s", "step_err_mean_mm", "step_err_max_mm", "energy_gap",
+            "rollout_err_mm", "penetration_fraction_max", "stretch_max", "any_nan")
     for scene, rep in reports.items():
         meta = rep.get("_scene", {})
         lines += [f"## {scene} ({', '.join(f'{k}: {v} vertices' for k, v in meta.get('vertices', {}).items())}, "
@@ -157,9 +159,13 @@ def report_markdown(reports: dict, machine: str) -> str:
             if name.startswith("_"):
                 continue
             cells = []
+            verts = sum(meta.get("vertices", {}).values())
             for c in cols:
-                v = r[c]
+                # a scene file saved before the column existed: the same quantity from its parts
+                v = r.get(c, verts / (r["ms_per_frame"] / 1000.0) if c == "vertex_steps_per_s" and r["ms_per_frame"]
+                          else 0.0)
                 cells.append(str(v) if isinstance(v, bool) else (f"{v:.4f}" if c in ("energy_gap", "penetration_fraction_max")
+                                                                 else f"{v:,.0f}" if c == "vertex_steps_per_s"
                                                                  else f"{v:.3g}" if c != "ms_per_frame" else f"{v:.1f}"))
             inside = fronts[name]["dominated_by_within_limits"]
             rest = [c for c in fronts[name]["dominated_by"] if c not in inside]

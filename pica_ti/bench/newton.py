@@ -282,6 +282,7 @@ def _row(name, m, solver, iters, substeps, times, states, stretch, self_ref, pic
     t = np.asarray(times[1:] if len(times) > 1 else times)
     row = {"setting": name, "solver": solver, "iterations": iters, "substeps": substeps,
            "vertices": int(m.num_vertices), "ms_per_frame": float(1000 * t.mean()), "fps": float(1 / t.mean()),
+           "vertex_steps_per_s": float(m.num_vertices / t.mean()),
            "stretch_max": _finite(max(stretch)), "any_nan": bool(not all(np.isfinite(s.x).all() for s in states))}
     frames = len(states)
     for key, ref in (("self", self_ref), ("ref", pica_ref)):

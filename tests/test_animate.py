@@ -222,6 +222,30 @@ def refused_in_process(main, argv, capsys, *words):
         assert w in err[0], (w, err[0])
 
 
+def test_animate_takes_another_neural_checkpoint(tiny_run, tmp_path, capsys, run, animations):
+    """--checkpoint (a fine-tune's weights) reaches the neural stepper: the shipped file gives
+    the default animation exactly, other weights another one; misuse is refused by name."""
+    from pica_ti.cloth.stepper import make_stepper
+    from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
+
+    av = run.avatar
+    motion = load_motion("run", av, 4, 30.0)
+    same = simulate_avatar(av, motion, Material(), "neural", 4,
+                           stepper=make_stepper("neural", substeps="auto", checkpoint=DEFAULT_CHECKPOINT))
+    assert np.array_equal(same["cloth_x"], animations["neural"]["cloth_x"])
+    ck = torch.load(DEFAULT_CHECKPOINT, map_location="cpu", weights_only=False)
+    ck["state_dict"] = {k: v * 1.5 for k, v in ck["state_dict"].items()}
+    torch.save(ck, tmp_path / "other.pt")
+    other = simulate_avatar(av, motion, Material(), "neural", 4,
+                            stepper=make_stepper("neural", substeps="auto", checkpoint=tmp_path / "other.pt"))
+    assert np.abs(other["cloth_x"] - same["cloth_x"]).max() > 1e-4
+    refused_in_process(tool("animate"), [tiny_run, "--motion", "spin", "--out", tmp_path / "a", "--checkpoint",
+                                         tmp_path / "other.pt"], capsys, "--stepper neural")
+    refused_in_process(tool("animate"), [tiny_run, "--motion", "spin", "--out", tmp_path / "a", "--stepper", "neural",
+                                         "--checkpoint", tmp_path / "missing.pt"], capsys, "missing.pt")
+    assert not (tmp_path / "a").exists()
+
+
 def test_a_run_folder_without_a_finished_fit_is_refused(tiny_run, tmp_path, capsys):
     half = tmp_path / "half"
     half.mkdir()

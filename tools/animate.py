@@ -38,6 +38,8 @@ def main(argv=None) -> int:
                     "(the frame-tied deformation left out)")
     ap.add_argument("--material", help="a material.json to use instead of RUN_DIR/material.json")
     ap.add_argument("--subject", help="the subject folder, if it moved since the fit")
+    ap.add_argument("--checkpoint", default=None,
+                    help="neural stepper weights (default: the shipped ones), e.g. a tools/train_gnn.py --finetune result")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
@@ -58,6 +60,14 @@ def main(argv=None) -> int:
         meta = run.subject_meta()
         fps = args.fps or float(meta.get("fps", 30.0))
         motion = load_motion(args.motion, run.avatar, args.frames, fps)
+        stepper = None
+        if args.checkpoint is not None:
+            if args.stepper != "neural":
+                raise PicaError(f"--checkpoint: weights are for the neural stepper; add --stepper neural "
+                                f"(got --stepper {args.stepper})")
+            from pica_ti.cloth.stepper import make_stepper
+
+            stepper = make_stepper("neural", substeps="auto", checkpoint=args.checkpoint)  # a bad file fails here
         material, source = load_material(args.material or run.material_file)
         if args.material and not Path(args.material).is_file():
             raise PicaError(f"--material: {args.material!r} does not exist")
@@ -65,7 +75,8 @@ def main(argv=None) -> int:
             m = animate(run.avatar, motion, material, cams, tmp, args.stepper, args.frames, fps, names,
                         meta.get("background"), progress=not args.quiet,
                         extra_metrics={"run": str(Path(args.run).resolve()), "motion": args.motion,
-                                       "material_source": source}, start=args.start)
+                                       "material_source": source,
+                                       "checkpoint": args.checkpoint}, start=args.start, stepper=stepper)
     except KeyboardInterrupt:
         print(f"interrupted: nothing was written to {args.out}", file=sys.stderr)
         return 130

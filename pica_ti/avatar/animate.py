@@ -251,20 +251,22 @@ def animate(av: Avatar, motion: Motion, material: Material, cams: list[Camera], 
 def animate_sim(av: Avatar, motion: Motion, material: Material, cams: list[Camera], out, stepper_name: str = "classical",
             frames: int | None = None, fps: float = 30.0, view_names: list[str] | None = None, background=None,
             progress: bool = True, extra_metrics: dict | None = None, start: str = "reconstruction",
-            layers: AvatarLayers | None = None, renderer=None) -> dict:
+            layers: AvatarLayers | None = None, renderer=None, stepper=None) -> dict:
     """Animate ``av`` through ``motion`` and write into the folder ``out`` (which must exist):
     frames/VIEW_TTTT.png, VIEW.mp4 per camera, meshes.xdmf (body and clothing per frame)
     and metrics.json (ms per frame split into body, cloth, gaussians and render; per-frame
     penetration and stretch of the clothing). Returns the metrics dict and the
     :func:`simulate_avatar` dict (trajectories). ``layers`` (default
     :func:`avatar_layers` of ``av`` from ``start``) and ``renderer`` (default ``av``: anything
-    with ``gaussians_at`` and ``render_gaussians``) are what virtual try-on replaces."""
+    with ``gaussians_at`` and ``render_gaussians``) are what virtual try-on replaces;
+    ``stepper``: a configured stepper instead of ``stepper_name``'s default (e.g. a neural
+    stepper with a fine-tuned checkpoint)."""
     from pica_ti.io import atomic_write_json, write_png, write_xdmf_sequence
 
     out = Path(out)
     names = view_names or [f"cam{i:02d}" for i in range(len(cams))]
     sim = simulate_avatar(av, motion, material, stepper_name, frames, fps, progress=progress,
-                          layers=layers or avatar_layers(av, start))
+                          layers=layers or avatar_layers(av, start), stepper=stepper)
     n = len(sim["body_x"])
     (out / "frames").mkdir(parents=True, exist_ok=True)
     W, H = cams[0].width, cams[0].height

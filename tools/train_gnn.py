@@ -109,7 +109,9 @@ def main(argv=None) -> int:
             from pica_ti.sim.scene import load_scene
 
             stem = load_scene(a.finetune).name
-            fields = {**FINETUNE_DEFAULTS, "init": str(DEFAULT_CHECKPOINT), **fields, "finetune": a.finetune}
+            # a file by its absolute path, so the run's config reads the same from anywhere
+            target = str(Path(a.finetune).resolve()) if Path(a.finetune).is_file() else a.finetune
+            fields = {**FINETUNE_DEFAULTS, "init": str(DEFAULT_CHECKPOINT), **fields, "finetune": target}
             a.out = a.out or "out/finetune"
             a.name = a.name or f"gnn_finetuned_{stem}"
         a.out = a.out or "pica_ti/nn/weights"

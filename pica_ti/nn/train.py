@@ -100,6 +100,9 @@ class TrainConfig:
         if self.loss not in ("energy", "cycle"):
             raise PicaError(f"train: loss must be 'energy' or 'cycle', got {self.loss!r}")
         split.check_training_motions(self.motions)
+        if self.lr < 0 or (self.lr > 0 and not self.lr_final > 0):
+            raise PicaError(f"train: lr must be >= 0 and, when positive, lr_final > 0 (the schedule is geometric); "
+                            f"got lr {self.lr!r}, lr_final {self.lr_final!r}")
         if not isinstance(self.batch, int) or self.batch < 1:
             raise PicaError(f"train: batch must be a positive integer (samples per iteration), got {self.batch!r}")
 
@@ -367,8 +370,8 @@ class Trainer:
         return min(self.cfg.max_rollout, 1 + (it * 2 * self.cfg.max_rollout) // max(self.cfg.iterations, 1))
 
     def lr(self, it: int) -> float:
-        if self.cfg.lr <= 0.0 or self.cfg.lr_final <= 0.0:
-            return self.cfg.lr if self.cfg.lr <= 0.0 else self.cfg.lr * (1 - it / max(self.cfg.iterations, 1))
+        if self.cfg.lr == 0.0:  # a frozen network (an ablation): no schedule
+            return 0.0
         f = it / max(self.cfg.iterations, 1)
         return self.cfg.lr * (self.cfg.lr_final / self.cfg.lr) ** f
 

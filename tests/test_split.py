@@ -86,3 +86,40 @@ def test_compare_suite_heldout_adds_the_heldout_scenes(tmp_path, capsys):
     assert "both named" in err and first.name in err
     assert compare.main(["--out", str(tmp_path / "out2")]) == 2
     assert "--suite heldout" in capsys.readouterr().err
+
+
+def test_bodies_and_cuts_are_drawn_only_when_asked_and_stay_off_the_suite():
+    """phenotype_jitter / garment_jitter draw a body and a cut per sequence (within their
+    ranges, never near a held-out scene); at 0 the pool is the committed one's."""
+    from pica_ti.cloth.garment import TEMPLATE_DEFAULTS
+
+    plain, _ = pool_specs(TrainConfig())
+    assert all("phenotype" not in s and "garment_params" not in s for s in plain)
+    wide, _ = pool_specs(TrainConfig(phenotype_jitter=0.45, garment_jitter=0.4, sequences=60))
+    assert not [s for s in wide if split.conflicts(s)]
+    for s in wide:
+        assert all(0.05 - 1e-12 <= v <= 0.95 + 1e-12 for v in s["phenotype"].values())
+        d = TEMPLATE_DEFAULTS[s["template"]]
+        assert set(s["garment_params"]) == set(d) - {"edge_length"}
+        assert all(0.6 * d[k] - 1e-12 <= v <= 1.4 * d[k] + 1e-12 for k, v in s["garment_params"].items())
+    spread = [s["phenotype"]["weight"] for s in wide]
+    assert max(spread) - min(spread) > 0.6
+    # a body near a held-out one is refused: the check reads the spec's own phenotype
+    c = split.heldout_cases()[0]
+    assert any("body near" in w for w in split.conflicts(dict(wide[0], phenotype=dict(c.phenotype))))
+    with pytest.raises(PicaError, match="phenotype_jitter must be in"):
+        TrainConfig(phenotype_jitter=0.7).check()
+
+
+def test_a_drawn_body_and_cut_reach_the_simulated_sequence(tmp_path):
+    from pica_ti.nn.train import make_sequence
+
+    cfg = TrainConfig(frames=4, templates=("skirt",), edge_lengths=(0.06,), motions=("walk",))
+    base = {"template": "skirt", "edge_length": 0.06, "motion": "walk", "speed": 1.0, "material": asdict(Material())}
+    plain = make_sequence(base, cfg)
+    other = make_sequence(dict(base, phenotype={"weight": 0.9, "height": 0.8},
+                               garment_params={"length": 0.3, "flare": 0.3}), cfg)
+    h = lambda seq: float(seq.frames[0].vertices[:, 1].max() - seq.frames[0].vertices[:, 1].min())  # noqa: E731
+    assert h(other) > h(plain) + 0.05  # a taller body
+    drop = lambda seq: float(seq.model.rest[:, 1].max() - seq.model.rest[:, 1].min())  # noqa: E731
+    assert drop(other) < drop(plain) - 0.05  # a shorter skirt (0.30 against 0.45 m)

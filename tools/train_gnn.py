@@ -37,7 +37,7 @@ FINETUNE_DEFAULTS = dict(lr=2e-4, lr_final=5e-5, collision_w0=1.0, sequences=6, 
 
 FIELDS = ("iterations", "minutes", "seed", "latent", "steps", "levels", "sequences", "frames", "lr", "max_rollout",
           "motion_jitter", "lr_final", "collision_w0", "init", "loss", "correct_clusters", "correct_smooth",
-          "correct_sweeps", "threads", "batch")
+          "correct_sweeps", "threads", "batch", "phenotype_jitter", "garment_jitter")
 
 
 def config_from_file(path: str) -> dict:
@@ -87,6 +87,12 @@ def main(argv=None) -> int:
     ap.add_argument("--max-rollout", type=int, help=f"({d.max_rollout})")
     ap.add_argument("--motion-jitter", type=float,
                     help=f"draw each training motion's parameters within default*(1 +- J) (0: defaults; {d.motion_jitter})")
+    ap.add_argument("--phenotype-jitter", type=float,
+                    help=f"draw each sequence's Anny body: every phenotype value in 0.5 +- J (0: the default body; "
+                         f"{d.phenotype_jitter})")
+    ap.add_argument("--garment-jitter", type=float,
+                    help=f"draw each sequence's cut: every template parameter but the edge in default*(1 +- J) "
+                         f"({d.garment_jitter})")
     ap.add_argument("--lr-final", type=float, help=f"learning rate at the last iteration ({d.lr_final})")
     ap.add_argument("--collision-w0", type=float,
                     help=f"initial weight of the collision penalty (1: no ramp, for fine-tuning; {d.collision_w0})")

@@ -87,16 +87,16 @@ def heldout_cases() -> tuple[HeldOutCase, ...]:
 
 
 def conflicts(spec: dict, phenotype: dict | None = None) -> list[str]:
-    """Why the training sequence ``spec`` (a pool spec: template, edge_length, motion, speed,
-    params, material; body ``phenotype``, None: the default body's) comes near a held-out
-    scene; empty when it does not."""
+    """Why the training sequence ``spec`` (a pool spec: template, edge_length, garment_params,
+    motion, speed, params, material, phenotype) comes near a held-out scene; empty when it
+    does not. ``phenotype`` overrides the spec's (None: the spec's, else the default body's)."""
     from pica_ti.body.estimates import full_phenotype
     from pica_ti.cloth.garment import template_params
 
     why = []
     if spec["motion"] in HELDOUT_MOTIONS:
         why.append(f"motion {spec['motion']!r} is held out")
-    ph = full_phenotype(phenotype)
+    ph = full_phenotype(phenotype if phenotype is not None else spec.get("phenotype"))
     t = tempo(spec["motion"], spec.get("speed", 1.0), spec.get("params"))
     gp = template_params(spec["template"], {"edge_length": spec["edge_length"], **spec.get("garment_params", {})},
                          "training spec")

@@ -73,6 +73,12 @@ class TrainConfig:
     # defaults, as gnn_latent32.pt's pool): that network learned its four training motions
     # but not run and jump, when only the speed was varied
     motion_jitter: float = 0.3
+    # bodies and garment cuts (issue 21: the committed networks saw one body and the
+    # templates' default cuts): each Anny phenotype value drawn in 0.5 +- phenotype_jitter
+    # (within [0, 1]), each template parameter but the edge length in default * (1 +-
+    # garment_jitter); 0: the default body and cuts, and the draws of the committed pools
+    phenotype_jitter: float = 0.0
+    garment_jitter: float = 0.0
     fps: float = 30.0
     body_topology: str = "notoes_collapse10pc"
     checkpoint_every: int = 200
@@ -97,6 +103,11 @@ class TrainConfig:
         """PicaError naming the setting that is out of its range."""
         if not 0.0 <= self.motion_jitter < 1.0:
             raise PicaError(f"train: motion_jitter must be in [0, 1), got {self.motion_jitter!r}")
+        if not 0.0 <= self.phenotype_jitter <= 0.5:
+            raise PicaError(f"train: phenotype_jitter must be in [0, 0.5] (Anny's values lie in [0, 1]), "
+                            f"got {self.phenotype_jitter!r}")
+        if not 0.0 <= self.garment_jitter < 0.8:
+            raise PicaError(f"train: garment_jitter must be in [0, 0.8), got {self.garment_jitter!r}")
         if self.loss not in ("energy", "cycle"):
             raise PicaError(f"train: loss must be 'energy' or 'cycle', got {self.loss!r}")
         split.check_training_motions(self.motions)
@@ -160,8 +171,11 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
         sc = finetune_scene(cfg)
     else:
         sc = _default_scene(cfg)
+        if spec.get("phenotype"):
+            sc.body = dict(sc.body, phenotype=dict(spec["phenotype"]))
         mat = Material(**spec["material"])
-        g = GarmentSpec(name=spec["template"], template=spec["template"], params={"edge_length": spec["edge_length"]},
+        g = GarmentSpec(name=spec["template"], template=spec["template"],
+                        params={"edge_length": spec["edge_length"], **spec.get("garment_params", {})},
                         mesh=None, pins="top", edge_length=None, material=mat, where=f"pool {spec['template']}")
         sc.garments = [g]
     sc.motion = {"name": spec["motion"], "speed": spec["speed"], "params": dict(spec.get("params", {})),
@@ -255,6 +269,18 @@ def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
                "material": asdict(m)}
         if cfg.motion_jitter and not default:
             out["params"] = sample_motion_params(rng, out["motion"], cfg.motion_jitter)
+        # drawn only when asked for, so the committed pools' draws stay as they were
+        if cfg.phenotype_jitter and not default:
+            from pica_ti.body.estimates import SHAPE_KEYS
+
+            j = cfg.phenotype_jitter
+            out["phenotype"] = {k: float(np.clip(0.5 + rng.uniform(-j, j), 0.0, 1.0)) for k in SHAPE_KEYS}
+        if cfg.garment_jitter and not default:
+            from pica_ti.cloth.garment import TEMPLATE_DEFAULTS
+
+            j = cfg.garment_jitter
+            out["garment_params"] = {k: float(v * rng.uniform(1 - j, 1 + j))
+                                     for k, v in TEMPLATE_DEFAULTS[out["template"]].items() if k != "edge_length"}
         return out
 
     def training_spec():
@@ -296,9 +322,10 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True, ranks: R
             key = f"ft-{s['scene']}_{key}"
         path = pool_dir / key
         seq = _load_sequence(path) if path.is_file() else None
-        if seq is not None and (seq.spec.get("material") != s["material"]
-                                or seq.spec.get("params", {}) != s.get("params", {})
-                                or seq.spec.get("speed") != s.get("speed")):
+        stale = seq is not None and (any(seq.spec.get(k) != s.get(k) for k in ("material", "speed", "phenotype",
+                                                                               "garment_params"))
+                                     or seq.spec.get("params", {}) != s.get("params", {}))
+        if stale:
             seq = None
         return path, seq
 

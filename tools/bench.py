@@ -11,6 +11,10 @@
 splatting) at 512x512 with one camera, split per part (pica_ti/bench/animate.py); ``--run``
 times a fitted avatar instead of the default scene's.
 
+``--only scaling`` times the cloth steppers on the skirt at ~1k, ~5k and ~20k vertices with 1
+and 2 threads in one run (one worker process per thread count; ``--settings`` here lists
+method names; timings only; pica_ti/bench/scaling.py; runs only when asked for).
+
 ``--only newton`` runs the optional side-by-side with the ``newton`` package's VBD and XPBD
 cloth solvers (pica_ti/bench/newton.py; needs the ``bench`` extra: ``pip install -e .[bench]``).
 It runs only when asked for.
@@ -38,7 +42,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--quick", action="store_true", help="smaller sizes and fewer frames")
-    ap.add_argument("--only", choices=("cloth", "splat", "animate", "material", "placement", "newton"),
+    ap.add_argument("--only", choices=("cloth", "splat", "animate", "material", "placement", "newton", "scaling"),
                     help="one benchmark; 'newton' (the optional Newton VBD/XPBD side-by-side) runs only when named")
     ap.add_argument("--sizes", help="cloth sizes, comma-separated, from 1k,5k,20k")
     ap.add_argument("--settings", help="cloth settings whose names start with these, comma-separated "
@@ -107,6 +111,14 @@ def main(argv=None) -> int:
                 for x in r["rows"]]
         print(table(rows, ["subject", "stretch_err_%", "shear_err_%", "bending_err_%", "rms_mm_initial",
                            "rms_mm_final", "iterations"]))
+    if args.only == "scaling":
+        from pica_ti.bench.scaling import SETTINGS, run_scaling_benchmark
+
+        sizes = args.sizes.split(",") if args.sizes else (["1k", "5k"] if args.quick else ["1k", "5k", "20k"])
+        settings = args.settings.split(",") if args.settings else list(SETTINGS)
+        result["scaling"] = r = run_scaling_benchmark(sizes, settings=settings, frames=4 if args.quick else 6)
+        print(table(r["rows"], ["size", "vertices", "setting", "threads", "ms_per_frame", "vertex_steps_per_s",
+                                "stretch_max", "penetration_fraction_max"]))
     if args.only == "placement":
         from pica_ti.bench.placement import run_placement_benchmark
 

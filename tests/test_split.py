@@ -123,3 +123,22 @@ def test_a_drawn_body_and_cut_reach_the_simulated_sequence(tmp_path):
     assert h(other) > h(plain) + 0.05  # a taller body
     drop = lambda seq: float(seq.model.rest[:, 1].max() - seq.model.rest[:, 1].min())  # noqa: E731
     assert drop(other) < drop(plain) - 0.05  # a shorter skirt (0.30 against 0.45 m)
+
+
+def test_a_cut_the_builder_refuses_is_pulled_back_towards_the_default():
+    """The first draw of a wide pool is a long t-shirt at 4 cm edges whose remesh has a
+    degenerate face: make_sequence refuses it by name, simulate_spec pulls the cut halfway to
+    the default and keeps the drawn cut in the spec (so a cached file is recognised)."""
+    from pica_ti.cloth.garment import TEMPLATE_DEFAULTS
+    from pica_ti.nn.train import make_sequence, simulate_spec
+
+    cfg = TrainConfig(phenotype_jitter=0.4, garment_jitter=0.3, frames=2)
+    spec = pool_specs(cfg)[0][0]
+    assert spec["template"] == "tshirt" and spec["edge_length"] == 0.04
+    with pytest.raises(PicaError, match="aspect ratio"):
+        make_sequence(spec, cfg)
+    seq = simulate_spec(spec, cfg)
+    assert seq.spec["garment_params"] == spec["garment_params"]
+    d = TEMPLATE_DEFAULTS["tshirt"]
+    used = seq.spec["garment_params_used"]
+    assert all(used[k] == pytest.approx(0.5 * (spec["garment_params"][k] + d[k])) for k in used)

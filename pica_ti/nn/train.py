@@ -199,6 +199,30 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
     return Sequence(model, frames, x, v, pins, spec)
 
 
+def simulate_spec(spec: dict, cfg: TrainConfig) -> Sequence:
+    """:func:`make_sequence`, except that a drawn cut the garment builder refuses (a remesh
+    at the drawn edge length with a degenerate face: a long t-shirt at 4 cm edges) is pulled
+    halfway back to the template's default cut, up to three times; the sequence's spec keeps
+    the drawn cut (so the pool cache recognises it) and records the one simulated."""
+    from pica_ti.cloth.garment import TEMPLATE_DEFAULTS
+
+    s = spec
+    for attempt in range(4):
+        try:
+            seq = make_sequence(s, cfg)
+        except PicaError:
+            drawn = s.get("garment_params")
+            if not drawn or attempt == 3:
+                raise
+            d = TEMPLATE_DEFAULTS[s["template"]]
+            s = dict(s, garment_params={k: 0.5 * (v + d[k]) for k, v in drawn.items()})
+            continue
+        if s is not spec:
+            seq.spec = dict(seq.spec, garment_params=spec["garment_params"], garment_params_used=s["garment_params"])
+        return seq
+    raise AssertionError("unreachable")
+
+
 def sample_motion_params(rng: np.random.Generator, motion: str, jitter: float) -> dict:
     """Parameters of ``motion`` drawn in default * [1 - jitter, 1 + jitter], clipped to their
     bounds (:func:`pica_ti.body.motion.motion_params`); the blend-in ramp and unset or zero
@@ -333,7 +357,7 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True, ranks: R
         for j, (kind, i, s) in enumerate(jobs):
             path, seq = cached(kind, i, s)
             if j % ranks.world == ranks.rank and seq is None:
-                seq = make_sequence(s, cfg)
+                seq = simulate_spec(s, cfg)
                 with atomic_path(path) as tmp, open(tmp, "wb") as fh:
                     pickle.dump(seq, fh)
         barrier(ranks)
@@ -341,7 +365,7 @@ def build_pool(cfg: TrainConfig, pool_dir: Path, progress: bool = True, ranks: R
     for kind, i, s in tqdm(jobs, desc="pool (classical rollouts)", disable=not progress):
         path, seq = cached(kind, i, s)
         if seq is None:
-            seq = make_sequence(s, cfg)
+            seq = simulate_spec(s, cfg)
             with atomic_path(path) as tmp, open(tmp, "wb") as fh:
                 pickle.dump(seq, fh)
         out.append((kind, seq))

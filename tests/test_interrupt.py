@@ -74,11 +74,19 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     if rc == 0:
         pytest.skip("the run finished before the kill")
     assert rc == -signal.SIGKILL
+    if not (out / ".checkpoint.pkl").exists():
+        # the kill landed after the results were written and the checkpoint removed (a
+        # rollout is about 1 s here): then the results are whole
+        np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
+        return
     with open(out / ".checkpoint.pkl", "rb") as fh:
         saved = pickle.load(fh)  # never a half-written file
     assert saved["t"] in (10, 20)
     leftovers = [p.name for p in out.iterdir() if p.name != ".checkpoint.pkl"]
-    assert all(n.startswith(".checkpoint.pkl.") and n.endswith(".tmp") for n in leftovers), leftovers
+    stray = [n for n in leftovers if not (n.startswith(".checkpoint.pkl.") and n.endswith(".tmp"))]
+    # other files only when the kill landed while the results were being written, after the
+    # last checkpoint: the checkpoint then still stands, and --resume writes them again
+    assert not stray or saved["t"] == 20, leftovers
     r = subprocess.run(_cmd(out, "--resume"), capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)

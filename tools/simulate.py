@@ -44,11 +44,15 @@ def main(argv=None) -> int:
         if ckpt.exists() and not args.resume:
             ckpt.unlink()  # a fresh run unless --resume is asked for
         try:
-            res = run_scene(scene, args.stepper, args.frames, progress=not args.quiet, checkpoint=ckpt)
+            res = run_scene(scene, args.stepper, args.frames, progress=not args.quiet, checkpoint=ckpt,
+                            keep_checkpoint=True)
         except KeyboardInterrupt:
             print(f"interrupted: the frames done are kept in {ckpt}; run again with --resume", file=sys.stderr)
             return 130
         write_result(res, args.out, args.per_frame or scene.output["per_frame"])
+        # only now: a kill while the results were written leaves the checkpoint to resume from
+        if ckpt.exists():
+            ckpt.unlink()
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

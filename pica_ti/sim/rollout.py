@@ -276,7 +276,8 @@ def scene_inputs_key(scene: Scene, stepper: str, n: int, extra_files=()) -> str:
 
 def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = None,
               progress: bool = True, checkpoint: str | Path | None = None,
-              checkpoint_every: int = 10, stepper_obj=None, garments: list | None = None) -> SimulationResult:
+              checkpoint_every: int = 10, stepper_obj=None, garments: list | None = None,
+              keep_checkpoint: bool = False) -> SimulationResult:
     """Simulate ``scene`` for ``frames`` frames (frame 0 is the initial state). ``stepper_obj``
     (a configured Stepper) overrides the stepper names of every garment.
 
@@ -302,7 +303,9 @@ def run_scene(scene: Scene, stepper: str | None = None, frames: int | None = Non
     roll = rollout(stepper_obj, setup, progress=progress, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
                    key=key, desc=f"{scene.name} [{stepper_name}]")
     ckpt = Path(checkpoint) if checkpoint else None
-    if ckpt is not None and ckpt.exists():
+    # keep_checkpoint: the caller removes it once the results are written, so a kill while
+    # they are written still leaves something to resume from
+    if ckpt is not None and ckpt.exists() and not keep_checkpoint:
         ckpt.unlink()
     summary = summarise_rollout(scene, stepper_name, setup, roll)
     return SimulationResult(np.arange(setup.num_frames) / scene.fps, setup.body_x, setup.body_faces, roll.x,

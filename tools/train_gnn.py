@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pica_ti.errors import PicaError  # noqa: E402
 from pica_ti.io import check_out_dir  # noqa: E402
+from pica_ti.nn import features as F  # noqa: E402
 from pica_ti.nn.distributed import SINGLE, init_from_env, shutdown  # noqa: E402
 from pica_ti.nn.train import TrainConfig, train  # noqa: E402
 
@@ -37,7 +38,7 @@ FINETUNE_DEFAULTS = dict(lr=2e-4, lr_final=5e-5, collision_w0=1.0, sequences=6, 
 
 FIELDS = ("iterations", "minutes", "seed", "latent", "steps", "levels", "sequences", "frames", "lr", "max_rollout",
           "motion_jitter", "lr_final", "collision_w0", "init", "loss", "correct_clusters", "correct_smooth",
-          "correct_sweeps", "threads", "batch", "phenotype_jitter", "garment_jitter")
+          "correct_sweeps", "threads", "batch", "phenotype_jitter", "garment_jitter", "drop_features", "pool_seed")
 
 
 def config_from_file(path: str) -> dict:
@@ -78,6 +79,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, help=f"samples per iteration, over all ranks ({d.batch})")
     ap.add_argument("--minutes", type=float, help="stop after this much wall-clock time")
     ap.add_argument("--seed", type=int, help=f"({d.seed})")
+    ap.add_argument("--pool-seed", type=int, help="seed of the pool's draws (default: --seed)")
     ap.add_argument("--latent", type=int, help=f"latent width ({d.latent})")
     ap.add_argument("--steps", type=int, help=f"message-passing steps ({d.steps})")
     ap.add_argument("--levels", type=int, help=f"graph levels the network supports ({d.levels})")
@@ -103,6 +105,9 @@ def main(argv=None) -> int:
     ap.add_argument("--correct-clusters", type=int, help=f"clusters of that correction ({d.correct_clusters})")
     ap.add_argument("--correct-smooth", type=int, help=f"its Jacobi smoothing steps ({d.correct_smooth})")
     ap.add_argument("--correct-sweeps", type=int, help=f"its smoothing sweeps ({d.correct_sweeps})")
+    ap.add_argument("--drop-features", type=lambda v: tuple(g for g in v.split(",") if g), metavar="G1,G2",
+                    help="a feature ablation: train (and run) with these feature groups zeroed; groups: "
+                         + ", ".join(F.FEATURE_GROUPS))
     ap.add_argument("--threads", type=int, help="torch threads (per rank)")
     ap.add_argument("--resume", action="store_true", help="continue from OUT/NAME_state.pt (any number of ranks)")
     ap.add_argument("--quiet", action="store_true")

@@ -40,6 +40,40 @@ NODE_FEATURES = ("vel_x", "vel_y", "vel_z", "normal_x", "normal_y", "normal_z", 
 EDGE_FEATURES = ("off_x", "off_y", "off_z", "strain", "strain_pred", "rest_x", "rest_y", "rest_z",
                  "log_rest_len")
 BODY_FEATURES = ("d_x", "d_y", "d_z", "gap", "n_x", "n_y", "n_z", "w_x", "w_y", "w_z", "gap_pred", "active")
+#: named groups of inputs an ablation can drop (``TrainConfig.drop_features``): the network is
+#: trained and run with those columns zeroed. Grouped by what each tests: the two physical
+#: hints (jacobi, lbs), the material, the garment's absolute scale and rest shape (the
+#: suspected cause of the held-out gap: "rest_shape"), the one-step predictions, the body's
+#: motion, and the body edges as a whole.
+FEATURE_GROUPS = {
+    "velocity": {"node": ("vel_x", "vel_y", "vel_z")},
+    "normals": {"node": ("normal_x", "normal_y", "normal_z")},
+    "params": {"node": tuple(f"param_{p}" for p in PARAMS)},
+    "jacobi": {"node": ("jacobi_x", "jacobi_y", "jacobi_z")},
+    "lbs": {"node": ("lbs_x", "lbs_y", "lbs_z")},
+    "rest_shape": {"edge": ("rest_x", "rest_y", "rest_z", "log_rest_len")},
+    "predictions": {"edge": ("strain_pred",), "body": ("gap_pred",)},
+    "body_motion": {"body": ("w_x", "w_y", "w_z")},
+    "body": {"body": BODY_FEATURES},
+}
+
+
+def feature_keep(drop) -> dict:
+    """Per kind ("node", "edge", "body") a float32 (F,) tensor of ones with the columns of the
+    dropped groups zeroed. PicaError naming an unknown group."""
+    from pica_ti.errors import PicaError
+
+    names = {"node": NODE_FEATURES, "edge": EDGE_FEATURES, "body": BODY_FEATURES}
+    keep = {k: torch.ones(len(v)) for k, v in names.items()}
+    for g in drop:
+        if g not in FEATURE_GROUPS:
+            raise PicaError(f"feature ablation: unknown feature group {g!r} (groups: {', '.join(FEATURE_GROUPS)})")
+        for kind, cols in FEATURE_GROUPS[g].items():
+            for c in cols:
+                keep[kind][names[kind].index(c)] = 0.0
+    return keep
+
+
 FEATURE_LAYOUT = {"version": 2, "node": list(NODE_FEATURES), "edge": list(EDGE_FEATURES),
                   "body": list(BODY_FEATURES), "vel_scale": VEL_SCALE, "body_radius": BODY_RADIUS,
                   "param_ranges": {k: list(v) for k, v in PARAM_RANGES.items()}}

@@ -109,13 +109,24 @@ class ClothGNN(nn.Module):
     in VEL_SCALE units. aggregators: per level :func:`aggregation_matrix` of its receivers,
     used when autograd is off (the stepper builds them once per garment).
 
-    A graph with fewer levels than ``levels`` passes empty edge sets for the missing ones."""
+    A graph with fewer levels than ``levels`` passes empty edge sets for the missing ones.
+    drop: names of :data:`~pica_ti.nn.features.FEATURE_GROUPS` whose input columns are zeroed
+    (a feature ablation; kept in ``config``, so a checkpoint runs as it was trained)."""
 
     def __init__(self, node_in: int, edge_in: int, body_in: int, latent: int = 64, steps: int = 8,
-                 levels: int = 3):
+                 levels: int = 3, drop: tuple = ()):
         super().__init__()
         self.config = dict(node_in=node_in, edge_in=edge_in, body_in=body_in, latent=latent, steps=steps,
                            levels=levels)
+        self.drop = tuple(drop)
+        if self.drop:
+            # only an ablation carries the key, so the committed checkpoints' configs and
+            # state dicts stay as they are; the masks are rebuilt from it, never saved
+            from pica_ti.nn.features import feature_keep
+
+            self.config["drop"] = list(self.drop)
+            for kind, keep in feature_keep(self.drop).items():
+                self.register_buffer(f"keep_{kind}", keep, persistent=False)
         self.levels = levels
         self.enc_node = mlp(node_in, latent, latent)
         self.enc_edge = nn.ModuleList(mlp(edge_in, latent, latent) for _ in range(levels))
@@ -130,6 +141,10 @@ class ClothGNN(nn.Module):
         empty = torch.zeros(0, dtype=torch.long)
         senders = list(senders) + [empty] * (self.levels - len(senders))
         receivers = list(receivers) + [empty] * (self.levels - len(receivers))
+        if self.drop:  # an ablation: the dropped feature groups read as zero
+            node = node * self.keep_node
+            edges = [e * self.keep_edge for e in edges]
+            body = body * self.keep_body
         h = self.enc_node(node)
         es = [enc(e) if len(e) else e.new_zeros(0, h.shape[1]) for enc, e in zip(self.enc_edge, edges)]
         b = self.enc_body(body) * mask

@@ -46,6 +46,9 @@ class TrainConfig:
     """Training settings (saved with the checkpoint). Times in seconds, lengths in metres."""
 
     seed: int = 0
+    # the pool's draws (None: seed): several seeds on one pool measure the training's own
+    # spread (tools/ablate_gnn.py)
+    pool_seed: int | None = None
     iterations: int = 6000
     # training samples (curriculum rollouts) per iteration, summed over the ranks of a
     # data-parallel run: the global batch, so a run's result does not depend on how many
@@ -98,6 +101,9 @@ class TrainConfig:
     # through ``motions`` (never the scene's own motion, which validates); None: the
     # general pool over templates, edges and materials
     finetune: str | None = None
+    # a feature ablation: these groups of features.FEATURE_GROUPS read as zero in training and
+    # at run time (the checkpoint carries them); (): every feature
+    drop_features: tuple = ()
 
     def check(self) -> None:
         """PicaError naming the setting that is out of its range."""
@@ -114,6 +120,10 @@ class TrainConfig:
         if self.lr < 0 or (self.lr > 0 and not self.lr_final > 0):
             raise PicaError(f"train: lr must be >= 0 and, when positive, lr_final > 0 (the schedule is geometric); "
                             f"got lr {self.lr!r}, lr_final {self.lr_final!r}")
+        unknown = [g for g in self.drop_features if g not in F.FEATURE_GROUPS]
+        if unknown:
+            raise PicaError(f"train: unknown feature group(s) {', '.join(map(repr, unknown))} in drop_features "
+                            f"(groups: {', '.join(F.FEATURE_GROUPS)})")
         if not isinstance(self.batch, int) or self.batch < 1:
             raise PicaError(f"train: batch must be a positive integer (samples per iteration), got {self.batch!r}")
 
@@ -282,7 +292,7 @@ def pool_specs(cfg: TrainConfig) -> tuple[list, list]:
     """The (training, validation) sequence specs, drawn from the seed (validation motions
     keep their default parameters and material)."""
     cfg.check()
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng(cfg.seed if cfg.pool_seed is None else cfg.pool_seed)
     if cfg.finetune:
         return finetune_specs(cfg, rng)
 
@@ -384,7 +394,7 @@ class Trainer:
         self.rng = np.random.default_rng(cfg.seed + 1)
         self.train_pool, self.val_pool = train_pool, val_pool
         self.net = ClothGNN(len(F.NODE_FEATURES), len(F.EDGE_FEATURES), len(F.BODY_FEATURES), cfg.latent,
-                            cfg.steps, cfg.levels)
+                            cfg.steps, cfg.levels, drop=cfg.drop_features)
         cfg.check()
         if cfg.init:
             from pica_ti.nn.stepper import load_checkpoint
@@ -624,7 +634,10 @@ def train(cfg: TrainConfig, out_dir: Path, pool_dir: Path | None = None, resume:
     state_path = out_dir / f"{name}_state.pt"
     if resume and state_path.is_file():
         st = torch.load(state_path, map_location="cpu", weights_only=False)
-        saved = {k: v for k, v in (st.get("train_config") or {}).items() if k not in RUNTIME_FIELDS}
+        # a setting the state predates was, by construction, at its default (new fields
+        # default to the behaviour before them)
+        defaults = TrainConfig().identity()
+        saved = {**defaults, **{k: v for k, v in (st.get("train_config") or {}).items() if k not in RUNTIME_FIELDS}}
         if saved != cfg.identity():
             differ = sorted(k for k in set(saved) | set(cfg.identity()) if saved.get(k) != cfg.identity().get(k))
             raise PicaError(f"{state_path}: was written with another training config (differs in "

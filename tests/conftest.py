@@ -67,6 +67,28 @@ def body():
 
 
 @pytest.fixture(scope="session")
+def tiny_setup(body):
+    """A coarse skirt on the default body and three body frames of a walk (shared by the
+    neural stepper and contact tests)."""
+    import torch as T
+
+    from pica_ti.body.rig import linear_blend_skinning
+    from pica_ti.cloth.model import BodyFrame, ClothModel
+    from pica_ti.cloth.garment import make_template
+    from pica_ti.cloth.material import Material
+    from pica_ti.body.motion import make_motion
+
+    g = make_template("skirt", body, {"edge_length": 0.06, "length": 0.3}, Material(), "skirt")
+    model = ClothModel.from_garment(g)
+    mo = make_motion("walk", frames=3, fps=30, bone_names=body.bone_names)
+    G = body.transforms(T.from_numpy(mo.rotvec).double(), T.from_numpy(mo.root_translation).double())
+    with T.no_grad():
+        bx = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
+    frames = [BodyFrame(bx[t], body.faces.numpy(), G[t]) for t in range(3)]
+    return model, frames
+
+
+@pytest.fixture(scope="session")
 def tiny_subject(tmp_path_factory):
     """A synthetic subject shared by the subject, fit and avatar tests: the default scene, 3
     ring views (cam01 held out), 3 frames, 48x40 pixels, and the test motion 'spin' in

@@ -186,27 +186,6 @@ def test_checkpoint_mismatches_are_named(tmp_path):
     assert meta["dt"] == pytest.approx(1 / 30)
 
 
-@pytest.fixture(scope="module")
-def tiny_setup(body):
-    """A coarse skirt on the default body, two body frames of a walk."""
-    import torch as T
-
-    from pica_ti.body.rig import linear_blend_skinning
-    from pica_ti.cloth.model import BodyFrame, ClothModel
-    from pica_ti.cloth.garment import make_template
-    from pica_ti.cloth.material import Material
-    from pica_ti.body.motion import make_motion
-
-    g = make_template("skirt", body, {"edge_length": 0.06, "length": 0.3}, Material(), "skirt")
-    model = ClothModel.from_garment(g)
-    mo = make_motion("walk", frames=3, fps=30, bone_names=body.bone_names)
-    G = body.transforms(T.from_numpy(mo.rotvec).double(), T.from_numpy(mo.root_translation).double())
-    with T.no_grad():
-        bx = linear_blend_skinning(body.rest_vertices.double(), body.weights.double(), G).numpy()
-    frames = [BodyFrame(bx[t], body.faces.numpy(), G[t]) for t in range(3)]
-    return model, frames
-
-
 @pytest.mark.parametrize("name", ["gnn_small_jitter", "gnn_latent32"])
 def test_committed_checkpoints_load_and_step(tiny_setup, name):
     """Each committed checkpoint matches this code's layout and architecture and gives a

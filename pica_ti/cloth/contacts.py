@@ -3,6 +3,8 @@ a garment can touch) and the per-garment contact tracker both steppers share.
 
 Contacts are computed once per step and handed to the energy as a :class:`ContactSet`
 (nearest body point, normal, activity, lagged normal force, body motion within the step).
+The per-step work is Taichi kernels (the collider's grid and query, proxy growth, contact
+tracking: :mod:`pica_ti.kernels.contact_track`); only the proxy's choice before a run uses scipy.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from pica_ti.cloth.energy import ContactSet
 from pica_ti.cloth.model import ClothModel
-from pica_ti.mesh.topology import vertex_normals
+from pica_ti.kernels.contact_track import PointProximity, VertexNormals, track_contacts
 
 
 @dataclass
@@ -62,6 +64,8 @@ class BodyContacts:
     def __init__(self, model: ClothModel, body_faces: np.ndarray, num_body_vertices: int):
         self.all_faces = np.asarray(body_faces).reshape(-1, 3)
         self.num_body_vertices = num_body_vertices
+        self.normals = VertexNormals(self.all_faces, num_body_vertices)  # of the whole body, as before
+        self._proximity: dict = {}  # reach m -> PointProximity
         self.grown = 0
         self.in_proxy = None  # None: every face (nothing to grow)
         if model.body_proxy is not None and len(model.body_proxy) < len(self.all_faces):
@@ -72,6 +76,7 @@ class BodyContacts:
     def rebuild(self) -> None:
         faces = self.all_faces if self.in_proxy is None else self.all_faces[self.in_proxy]
         self.faces = faces
+        self._faces32 = np.ascontiguousarray(faces, np.int32)
         # body vertices no proxy face touches: the only candidates for growing it
         covered = np.zeros(self.num_body_vertices, bool)
         covered[faces.ravel()] = True
@@ -102,9 +107,15 @@ class BodyContacts:
         out = self.uncovered
         if self.in_proxy is None or not self.in_proxy.any() or not len(out):
             return
-        d, _ = cKDTree(x).query(body[out], distance_upper_bound=radius + self.PROXY_GUARD)
+        reach = radius + self.PROXY_GUARD
+        prox = self._proximity.get(reach)
+        if prox is None:
+            prox = self._proximity[reach] = PointProximity(reach)
+        hit = prox.near(x, body[out])
+        if not hit.any():
+            return
         near = np.zeros(len(body), bool)
-        near[out[np.isfinite(d)]] = True
+        near[out[hit]] = True
         add = near[self.all_faces].any(1) & ~self.in_proxy
         if add.any():
             self.in_proxy |= add
@@ -130,19 +141,7 @@ class BodyContacts:
             return ContactSet.empty(len(x))
         self.collider.update(body_now if track else body_next)
         q = self.collider.query(x, s.radius)
-        act = (q["face"] >= 0) & free
-        tri = self.faces[np.maximum(q["face"], 0)]
-        p0 = np.einsum("nk,nkj->nj", q["bary"], body_now[tri])
-        p1 = np.einsum("nk,nkj->nj", q["bary"], body_next[tri])
-        if track:
-            vn = vertex_normals(body_next, self.all_faces)
-            normal = np.einsum("nk,nkj->nj", q["bary"], vn[tri])
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
-        else:
-            normal = q["normal"]
-        point = np.where(act[:, None], p1, 0.0)
-        normal = np.where(act[:, None], normal, 0.0)
-        motion = np.where(act[:, None], p1 - p0, 0.0)
-        gap = np.einsum("ij,ij->i", x - point, normal)
-        lam = np.where(act, 3.0 * s.kappa * np.maximum(s.eps - gap, 0.0) ** 2, 0.0)
+        vn = self.normals(body_next) if track else q["normal"]  # the latter unused: a placeholder
+        point, normal, act, lam, motion = track_contacts(x, q["face"], q["bary"], q["normal"], self._faces32,
+                                                         body_now, body_next, vn, free, track, s.kappa, s.eps)
         return ContactSet(point, normal, act, lam, motion)

@@ -101,6 +101,8 @@ def _row(size, setup: Setup, label: str, roll: Rollout, ref: Rollout, step_errs,
     if step_errs is not None:
         row["step_err_mean_mm"] = float(1000 * step_errs.mean())
         row["step_err_max_mm"] = float(1000 * step_errs.max())
+    if stepper is not None and getattr(stepper, "compile_seconds", None) is not None:
+        row["compile_seconds"] = float(stepper.compile_seconds)  # the first frame's, excluded above
     if stepper is not None and getattr(stepper, "report", None) is not None:
         row["substeps"] = int(stepper.report.substeps)
     return row

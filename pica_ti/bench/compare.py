@@ -102,6 +102,8 @@ def compare_scene(scene, methods=COMPARE_DEFAULT, frames: int | None = None, sta
                         "rollout_seconds": (n - 1) / scene.fps,
                         "penetration_fraction_max": m["penetration_fraction_max"], "stretch_max": m["stretch_max"],
                         "any_nan": m["any_nan"], "max_speed": m["max_speed"],
+                        **({"compile_seconds": steppers[name].compile_seconds}
+                           if getattr(steppers[name], "compile_seconds", None) is not None else {}),
                         **(steps.get(name) or {"step_err_mean_mm": 0.0, "step_err_max_mm": 0.0, "energy_gap": 0.0,
                                                "states": 0})}
     add_front_analysis(report)

@@ -50,6 +50,8 @@ METHODS = {
     "explicit": Method("explicit", {}, "explicit auto"),
     # the network with its safeguards; the stepper's default adds the two-grid cycle (neural+cycle)
     "neural": Method("neural", dict(coarse=0), "neural without the coarse step"),
+    # the same through torch.compile (its compile time: compare's compile_seconds)
+    "neural-compiled": Method("neural", dict(coarse=0, compile=True), "neural, torch.compile"),
     "neural-raw": Method("neural", dict(project_collisions=False, strain_limit=None, coarse=0),
                          "neural raw (no projection, no strain limit, no coarse step)"),
     # the same solver work as classical-n1
@@ -81,7 +83,8 @@ COMPARE_DEFAULT = ("reference", "classical", "classical-n3", "classical-n2", "cl
 #: the cloth benchmark's rows (after the reference), in order
 BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-pcg2",
                  "classical-n3", "classical-n3-pcg2", "classical-direct", "explicit",
-                 "classical-2grid", "neural+cycle", "neural+c128", "neural", "neural-raw", "neural+n1")
+                 "classical-2grid", "neural+cycle", "neural+c128", "neural", "neural-compiled", "neural-raw",
+                 "neural+n1")
 #: the pica_ti rows of the Newton side-by-side (body-free, classical only)
 NEWTON_PICA = ("classical-n1", "classical-n2-cg48", "classical")
 

@@ -20,6 +20,7 @@ the trainer share it, so the network is trained on exactly what it sees at run t
 """
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -32,8 +33,8 @@ from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
 from pica_ti.cloth.stepper import FrameMotion, GarmentCache, Stepper, Substep, check_substeps
 from pica_ti.cloth.energy import StepInputs, material_params
 from pica_ti.errors import PicaError
+from pica_ti.kernels.contact_track import VertexNormals
 from pica_ti.kernels.strain import StrainLimiter
-from pica_ti.mesh import topology as mesh_ops
 from pica_ti.nn import features as F
 from pica_ti.cloth.twogrid import cluster_labels, coarse_correction, two_grid_cycle
 from pica_ti.nn.gnn import ClothGNN, aggregation_matrix
@@ -69,6 +70,7 @@ class NeuralGarment:
         self.static = F.StaticEdges.of(self.graph, model.rest)
         self.kernels, self.contacts = garment_solver_data(model, body)
         self.params = material_params(model)
+        self.normals = VertexNormals(model.faces, model.num_vertices)  # a node feature, every step
         self.params_norm = F.normalise_params(self.params)
         self.masses = model.masses()
         self._limiter = None
@@ -116,7 +118,7 @@ def step_problem(model: ClothModel, cache: NeuralGarment, x_t: np.ndarray, v_t: 
     if not features:
         return StepProblem(None, [], cache.static.senders, cache.static.receivers, None, None, x_pred, inputs)
     lbs = pin - skin0 - dt * v_t
-    normals = mesh_ops.vertex_normals(x_t, model.faces)
+    normals = cache.normals(x_t)
     node = F.node_features(v_t * dt, normals, model.pinned, cache.params_norm, jac, lbs)
     edges = F.edge_features(cache.static, x_t, x_pred)
     body = F.body_features(x_t, x_pred, cset, p0)
@@ -184,14 +186,17 @@ class NeuralStepper(Stepper):
     frictionless coarse step) or k > 0 (default 3: a two-grid cycle with friction, see :func:`correct`);
     sweeps: its smoothing sweeps, each followed by a coarse step (default 2); use_network:
     False replaces the network's answer by its base (the inertial guess plus one Jacobi step),
-    the ablation compare.py reports as ``jacobi+cycle``."""
+    the ablation compare.py reports as ``jacobi+cycle``; compile: run the network through
+    ``torch.compile`` (dynamic shapes; compiled on the first step, whose wall time is kept in
+    ``compile_seconds``; if compiling fails, e.g. with no C++ compiler, it warns once, keeps
+    the reason in ``compile_error`` and runs eager)."""
 
     name = "neural"
 
     def __init__(self, checkpoint: str | Path | None = None, substeps: int | str = "auto",
                  project_collisions: bool = True, threads: int | None = None, refine: int = 0,
                  refine_cg: int = 30, strain_limit: float | None = 1.25, coarse: int = 128, coarse_iters: int = 1,
-                 smooth: int = 3, sweeps: int = 2, use_network: bool = True):
+                 smooth: int = 3, sweeps: int = 2, use_network: bool = True, compile: bool = False):
         from pica_ti.cloth.classical import ImplicitEulerStepper
 
         self.net, meta = load_checkpoint(checkpoint)
@@ -211,6 +216,12 @@ class NeuralStepper(Stepper):
         if not isinstance(use_network, bool):
             raise PicaError(f"stepper 'neural': use_network must be true or false, got {use_network!r}")
         self.use_network = use_network
+        if not isinstance(compile, bool):
+            raise PicaError(f"stepper 'neural': compile must be true or false, got {compile!r}")
+        self.compile = compile
+        self._forward = None  # the compiled network, once built
+        self.compile_seconds: float | None = None
+        self.compile_error: str | None = None
         if threads is not None:
             torch.set_num_threads(threads)
         self._cache = GarmentCache(self._build_garment)
@@ -257,6 +268,28 @@ class NeuralStepper(Stepper):
                                         BodyFrame(sub.body1, nxt.faces, nxt.transforms), sub.h, sub.pin, x_new)
         return x_new, (x_new - x) / sub.h
 
+    def forward(self, *args) -> torch.Tensor:
+        """The network's acceleration (N,3) for ClothGNN.forward's arguments: eager, or
+        compiled when ``compile`` (see the class docstring)."""
+        if not self.compile:
+            return self.net(*args)
+        if self._forward is None:
+            t0 = time.perf_counter()
+            try:
+                fn = torch.compile(self.net, dynamic=True)
+                out = fn(*args)
+            except Exception as exc:  # noqa: BLE001 - no compiler, an unsupported op: run eager
+                first = (str(exc).strip().splitlines() or [""])[0][:300]
+                self.compile_error = f"{type(exc).__name__}: {first}"
+                warnings.warn(f"stepper 'neural': torch.compile failed ({self.compile_error}); running eager",
+                              stacklevel=4)
+                self._forward = self.net
+                return self.net(*args)
+            self.compile_seconds = time.perf_counter() - t0
+            self._forward = fn
+            return out
+        return self._forward(*args)
+
     def predict(self, model, cache, x, v, b0, b1, skin0, pin, h) -> np.ndarray:
         """Positions (N,3) after one network step of h seconds."""
         prob = step_problem(model, cache, x, v, b0, b1, skin0, pin, h, self.contact, features=self.use_network)
@@ -269,8 +302,8 @@ class NeuralStepper(Stepper):
         x_new = prob.x_pred.copy()
         if self.use_network:
             with torch.no_grad():
-                a = self.net(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask,
-                             cache.aggregators)
+                a = self.forward(prob.node, prob.edges, prob.senders, prob.receivers, prob.body, prob.mask,
+                                 cache.aggregators)
             x_new += F.VEL_SCALE * a.double().numpy()
         x_new[model.pinned] = pin[model.pinned]
         if self.coarse:

@@ -65,3 +65,61 @@ def test_finetune_refusals_name_the_problem(tmp_path):
                                  motion_jitter=0.0, sequences=30))
     t = [split.tempo(s["motion"], s["speed"], s.get("params")) for s in specs if s["motion"] == "walk"]
     assert t and all(abs(np.log(x / 1.2)) >= split.TEMPO_BAND for x in t)
+
+
+def energy_sum(tr, pool) -> float:
+    """The incremental potential (J) at the network's answer, summed over every state of pool."""
+    import torch
+
+    from pica_ti.kernels.energy import IncrementalPotential
+
+    out = 0.0
+    for seq in pool:
+        cache = tr.cache(seq)
+        for t in range(1, len(seq.x) - 1):
+            x_new, inputs, _ = tr.net_step(seq, cache, seq.x[t], seq.v[t], t, 1.0)
+            out += float(IncrementalPotential.apply(x_new, torch.as_tensor(cache.params), cache.kernels, inputs))
+    return out
+
+
+def test_a_finetune_from_a_fitted_run_trains_on_the_avatars_own_clothing(tiny_run, tmp_path):
+    """--finetune RUN_DIR: the pool is the fitted avatar's clothing layer (its vertices, pins and
+    material) on its own body through the training motions; the subject's motion validates;
+    a short fine-tune lowers the step's energy on the avatar's own states and on that motion.
+
+    The energy itself is measured, not the training loss: the tiny fit's clothing is strained
+    (stretch 2.3 in its pool), the classical pool step barely lowers some states' energy, and
+    the loss, which divides by that decrease, reads -14 at the shipped weights."""
+    from pica_ti.avatar.animate import load_material
+    from pica_ti.avatar.run_dir import load_run
+
+    run = load_run(tiny_run)
+    cfg = TrainConfig(finetune=str(tiny_run), init=str(DEFAULT_CHECKPOINT), motions=("spin", "squat"), sequences=1,
+                      frames=10, val_sequences=1, iterations=60, lr=2e-4, lr_final=5e-5, collision_w0=1.0,
+                      max_rollout=2, seed=0)
+    train, val = build_pool(cfg, tmp_path / "pool", progress=False)
+    assert [s.spec["motion"] for s in val] == ["walk"]  # the tiny subject's own motion
+    assert train[0].spec["motion"] in ("spin", "squat") and train[0].spec["template"] == "avatar"
+    model = train[0].model
+    assert model.num_vertices == run.avatar.cloth_rest.shape[0]
+    np.testing.assert_array_equal(np.flatnonzero(model.pinned), np.sort(run.avatar.cloth_pinned))
+    assert train[0].spec["material"] == dict(vars(load_material(run.material_file)[0]))
+    tr = Trainer(cfg, train, val)
+    before, before_val = energy_sum(tr, train), energy_sum(tr, val)
+    for _ in range(cfg.iterations):
+        tr.train_iteration()
+    # measured: 8.63 -> 8.13 J on the training states, 11.32 -> 10.75 J on the held-out walk
+    assert energy_sum(tr, train) < 0.98 * before
+    assert energy_sum(tr, val) < 0.98 * before_val
+    # the bound can fail: with no learning rate the energy stays where the shipped weights put it
+    still = Trainer(TrainConfig(**{**vars(cfg), "lr": 0.0, "lr_final": 0.0}), train, val)
+    for _ in range(5):
+        still.train_iteration()
+    assert energy_sum(still, train) == pytest.approx(before, rel=1e-9)
+
+
+def test_a_finetune_from_an_unfinished_run_is_named(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"")
+    with pytest.raises(PicaError, match="avatar.pt: missing.*did not finish"):
+        pool_specs(TrainConfig(finetune=str(tmp_path / "run"), init=str(DEFAULT_CHECKPOINT)))

@@ -68,9 +68,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="output folder (default pica_ti/nn/weights; out/finetune with --finetune)")
     ap.add_argument("--name", default=None,
                     help="file stem of the outputs (default: the committed default's; gnn_finetuned_SCENE with --finetune)")
-    ap.add_argument("--finetune", default=None, metavar="SCENE",
-                    help="adapt the shipped network to this scene's garment, body and material (self-supervised "
-                         "on the same energy; the scene's own motion is held out and validates); pair with --minutes")
+    ap.add_argument("--finetune", default=None, metavar="SCENE_OR_RUN_DIR",
+                    help="adapt the shipped network to this scene's garment, body and material, or to a fitted "
+                         "avatar's (a tools/fit.py run folder: its clothing layer, body and material.json), "
+                         "self-supervised on the same energy; the scene's or subject's own motion is held out "
+                         "and validates; pair with --minutes")
     ap.add_argument("--pool", default="out/gnn_pool", help="folder caching the classical rollouts")
     ap.add_argument("--config", default=None,
                     help="start from the settings of this JSON (a run's NAME.json, or an object of TrainConfig "
@@ -119,9 +121,14 @@ def main(argv=None) -> int:
             from pica_ti.nn.stepper import DEFAULT_CHECKPOINT
             from pica_ti.sim.scene import load_scene
 
-            stem = load_scene(a.finetune).name
-            # a file by its absolute path, so the run's config reads the same from anywhere
-            target = str(Path(a.finetune).resolve()) if Path(a.finetune).is_file() else a.finetune
+            if Path(a.finetune).is_dir():  # a fitted avatar's run folder (tools/fit.py --out)
+                from pica_ti.avatar.run_dir import load_run
+
+                stem = load_run(a.finetune).root.resolve().name
+            else:
+                stem = load_scene(a.finetune).name
+            # a file or folder by its absolute path, so the run's config reads the same from anywhere
+            target = str(Path(a.finetune).resolve()) if Path(a.finetune).exists() else a.finetune
             fields = {**FINETUNE_DEFAULTS, "init": str(DEFAULT_CHECKPOINT), **fields, "finetune": target}
             a.out = a.out or "out/finetune"
             a.name = a.name or f"gnn_finetuned_{stem}"

@@ -173,10 +173,12 @@ def _default_scene(cfg: TrainConfig):
 
 def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Sequence:
     """Simulate one pool sequence with the classical solver (the physics of the scene)."""
-    from pica_ti.sim.metrics import summarise
-    from pica_ti.sim.rollout import prepare, rollout
+    from pica_ti.sim.rollout import prepare
     from pica_ti.sim.scene import GarmentSpec
 
+    run = finetune_run(cfg) if spec.get("finetune") else None
+    if run is not None:
+        return _avatar_sequence(run, spec, cfg)
     if spec.get("finetune"):
         sc = finetune_scene(cfg)
     else:
@@ -192,9 +194,28 @@ def make_sequence(spec: dict, cfg: TrainConfig, progress: bool = False) -> Seque
                  "file": None}
     sc.frames = cfg.frames
     sc.stepper = "classical"
-    setup = prepare(sc, cfg.frames)
+    return _rollout_sequence(prepare(sc, cfg.frames), spec, cfg, progress, sc.name)
+
+
+def _avatar_sequence(run, spec: dict, cfg: TrainConfig) -> Sequence:
+    """A pool sequence of a fitted avatar: its LBS body through the spec's motion, its
+    clothing layer simulated from the reconstruction (tools/animate.py's setup)."""
+    from pica_ti.avatar.animate import avatar_setup
+    from pica_ti.body.motion import make_motion
+
+    av = run.avatar
+    motion = make_motion(spec["motion"], frames=cfg.frames, fps=cfg.fps, speed=spec["speed"],
+                         bone_names=list(av.body.bone_names), **dict(spec.get("params", {})))
+    setup = avatar_setup(av, motion, Material(**spec["material"]), "classical", frames=cfg.frames, fps=cfg.fps)
+    return _rollout_sequence(setup, spec, cfg, False, run.root.name)
+
+
+def _rollout_sequence(setup, spec: dict, cfg: TrainConfig, progress: bool, name: str) -> Sequence:
+    from pica_ti.sim.metrics import summarise
+    from pica_ti.sim.rollout import rollout
+
     model = setup.models[0]
-    roll = rollout(None, setup, progress=progress, desc=f"{sc.name} [classical]")
+    roll = rollout(None, setup, progress=progress, desc=f"{name} [classical]")
     x = roll.x[model.name]
     dt = setup.dt
     v = np.zeros_like(x)
@@ -247,6 +268,30 @@ def sample_motion_params(rng: np.random.Generator, motion: str, jitter: float) -
     return out
 
 
+def finetune_run(cfg: TrainConfig):
+    """The fitted avatar's run folder (:class:`pica_ti.avatar.run_dir.FittedRun`) when
+    ``cfg.finetune`` is a folder (tools/fit.py's --out), else None (a scene). PicaError naming
+    the folder when it holds no finished fit."""
+    if not cfg.finetune or not Path(cfg.finetune).is_dir():
+        return None
+    from pica_ti.avatar.run_dir import load_run
+
+    return load_run(cfg.finetune)
+
+
+def finetune_run_motion(run) -> str:
+    """The procedural motion the avatar was fitted on (its subject.json 'motion'): the one a
+    fine-tune holds out to validate. PicaError when the subject's motion was a file."""
+    from pica_ti.body.motion import MOTION_NAMES
+
+    meta = run.subject_meta()
+    m = meta.get("motion")
+    if m not in MOTION_NAMES:
+        raise PicaError(f"--finetune {run.root}: the subject's motion {m!r} (subject.json) is not a procedural "
+                        f"motion ({', '.join(MOTION_NAMES)}), so the fine-tune has no held-out motion to validate on")
+    return m
+
+
 def finetune_scene(cfg: TrainConfig):
     """The fine-tuning scene of ``cfg.finetune``, loaded, with its one simulated garment
     (PicaError naming the scene otherwise)."""
@@ -264,12 +309,22 @@ def finetune_specs(cfg: TrainConfig, rng: np.random.Generator) -> tuple[list, li
     """Pool specs of a fine-tune: the scene's garment through the training motions at
     jittered speeds and parameters (never near the scene's own motion at its tempo, nor a
     held-out motion); the validation sequence is the scene's own motion."""
-    sc = finetune_scene(cfg)
-    g = sc.garments[0]
-    own = sc.motion["name"]
-    own_tempo = split.tempo(own, sc.motion.get("speed", 1.0), sc.motion.get("params"))
-    base = {"finetune": True, "template": g.template or "mesh", "edge_length": float(g.params.get("edge_length", 0.0)),
-            "material": asdict(g.material), "scene": sc.name}
+    run = finetune_run(cfg)
+    if run is not None:  # a fitted avatar: its clothing layer, body and (fitted) material
+        from pica_ti.avatar.animate import load_material
+
+        mat, _ = load_material(run.material_file)
+        own, own_speed, own_params = finetune_run_motion(run), 1.0, {}
+        base = {"finetune": True, "template": "avatar", "edge_length": 0.0, "material": asdict(mat),
+                "scene": run.root.name}
+    else:
+        sc = finetune_scene(cfg)
+        g = sc.garments[0]
+        own, own_speed, own_params = sc.motion["name"], float(sc.motion.get("speed", 1.0)), sc.motion.get("params")
+        base = {"finetune": True, "template": g.template or "mesh",
+                "edge_length": float(g.params.get("edge_length", 0.0)), "material": asdict(g.material),
+                "scene": sc.name}
+    own_tempo = split.tempo(own, own_speed, own_params)
 
     def draw():
         for _ in range(1000):
@@ -283,8 +338,7 @@ def finetune_specs(cfg: TrainConfig, rng: np.random.Generator) -> tuple[list, li
         raise PicaError(f"--finetune {cfg.finetune}: every draw came near the scene's own motion {own!r}; "
                         f"add other motions to train on")
 
-    val = [dict(base, motion=own, speed=float(sc.motion.get("speed", 1.0)), params=dict(sc.motion.get("params", {})))
-           for _ in range(cfg.val_sequences)]
+    val = [dict(base, motion=own, speed=own_speed, params=dict(own_params or {})) for _ in range(cfg.val_sequences)]
     return [draw() for _ in range(cfg.sequences)], val
 
 

@@ -25,6 +25,9 @@ from pica_ti.cloth.energy import StepInputs, material_params
 from pica_ti.constants import GRAVITY
 from pica_ti.errors import PicaError
 
+#: columns of ClothKernels.set_inputs' packed upload: x_prev, x_tilde, pin_target, contact
+#: point, normal and motion (3 each), active, lam
+INPUT_COLUMNS = 20
 CG_BLOCK = 8  # PCG iterations per kernel launch: launch overhead dominates small meshes
 # indices into the parameter array
 P_DENSITY, P_STRETCH, P_SHEAR, P_BENDING, P_DT, P_KAPPA, P_EPS, P_EPSU, P_BETA, P_MU, P_WIN, P_WFR = range(12)
@@ -570,7 +573,23 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 for c in ti.static(range(3)):
                     A[3 * v + r, 3 * v + c] += (1.0 - p) * D[v][r, c] + (p if r == c else 0.0)
 
-    return dict(assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
+    @ti.kernel
+    def load_inputs(src: ti.types.ndarray(dtype=real, ndim=2), xt: Vf, xtil: Vf, pin_target: Vf, cp: Vf, cn: Vf,
+                    cw: Vf, cact: If, clam: Sf):
+        """One step's per-vertex inputs from one packed (N, INPUT_COLUMNS) host array: one
+        launch where eight from_numpy copies were (each one a launch of its own)."""
+        ti.loop_config(serialize=serial)
+        for v in range(src.shape[0]):
+            xt[v] = ti.Vector([src[v, 0], src[v, 1], src[v, 2]])
+            xtil[v] = ti.Vector([src[v, 3], src[v, 4], src[v, 5]])
+            pin_target[v] = ti.Vector([src[v, 6], src[v, 7], src[v, 8]])
+            cp[v] = ti.Vector([src[v, 9], src[v, 10], src[v, 11]])
+            cn[v] = ti.Vector([src[v, 12], src[v, 13], src[v, 14]])
+            cw[v] = ti.Vector([src[v, 15], src[v, 16], src[v, 17]])
+            cact[v] = ti.cast(src[v, 18] != 0.0, ti.i32)
+            clam[v] = src[v, 19]
+
+    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
                 galerkin_values=galerkin_values, galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start,
                 pcg_block=pcg_block, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
@@ -670,6 +689,7 @@ class ClothKernels:
         self.D, self.Pinv = M(N), M(N)
         self.r, self.z, self.p, self.Ap, self.dx = V(N), V(N), V(N), V(N), V(N)
         self.cg = ti.ndarray(ti.f64, shape=4)
+        self._inputs = np.zeros((max(N, 1), INPUT_COLUMNS), nr)  # set_inputs' packed host buffer
         self.set_params(material_params(model))
 
     # ------------------------------------------------------------------ host-side setters
@@ -677,6 +697,12 @@ class ClothKernels:
         a = np.ascontiguousarray(np.asarray(a, dtype=self.np_real))
         if a.shape != (self.N, 3):
             raise PicaError(f"cloth '{self.model.name}': expected an array of shape ({self.N}, 3), got {a.shape}")
+        return a
+
+    def _checked(self, a, tail=(3,)):
+        a = np.asarray(a)
+        if a.shape != (self.N, *tail):
+            raise PicaError(f"cloth '{self.model.name}': expected an array of shape {(self.N, *tail)}, got {a.shape}")
         return a
 
     def set_params(self, params) -> None:
@@ -687,15 +713,15 @@ class ClothKernels:
     def set_inputs(self, inputs: StepInputs, inertia: bool = True, friction: bool = True) -> None:
         """Load one step's inputs; ``inertia``/``friction`` switch those terms (the explicit
         stepper uses the forces of the potential without them)."""
-        self.xt.from_numpy(self._vec(inputs.x_prev))
-        self.xtil.from_numpy(self._vec(inputs.x_tilde))
-        self.pin_target.from_numpy(self._vec(inputs.pin_target))
         c = inputs.contacts
-        self.cp.from_numpy(self._vec(c.point))
-        self.cn.from_numpy(self._vec(c.normal))
-        self.cw.from_numpy(self._vec(c.motion))
-        self.cact.from_numpy(np.asarray(c.active, np.int32))
-        self.clam.from_numpy(np.asarray(c.lam, self.np_real))
+        buf = self._inputs
+        for col, a in ((0, inputs.x_prev), (3, inputs.x_tilde), (6, inputs.pin_target), (9, c.point), (12, c.normal),
+                       (15, c.motion)):
+            buf[:, col:col + 3] = self._checked(a)
+        buf[:, 18] = self._checked(c.active, ())
+        buf[:, 19] = self._checked(c.lam, ())
+        self.k["load_inputs"](buf[:self.N], self.xt, self.xtil, self.pin_target, self.cp, self.cn, self.cw, self.cact,
+                              self.clam)
         for i, v in ((P_DT, inputs.dt), (P_KAPPA, inputs.kappa), (P_EPS, inputs.eps), (P_EPSU, inputs.eps_u),
                      (P_BETA, inputs.damping), (P_MU, inputs.friction), (P_WIN, 1.0 if inertia else 0.0),
                      (P_WFR, 1.0 if friction else 0.0)):

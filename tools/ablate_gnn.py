@@ -136,8 +136,7 @@ def main(argv=None) -> int:
 
         fields = {}
         if a.config:
-            sys.path.insert(0, str(ROOT / "tools"))
-            from train_gnn import config_from_file
+            from pica_ti.nn.train import config_from_file
 
             fields = config_from_file(a.config)
         build_pool(TrainConfig(**{**fields, "pool_seed": a.pool_seed}), Path(a.pool), progress=not a.quiet)

@@ -29,7 +29,7 @@ from pica_ti.errors import PicaError  # noqa: E402
 from pica_ti.io import check_out_dir  # noqa: E402
 from pica_ti.nn import features as F  # noqa: E402
 from pica_ti.nn.distributed import SINGLE, init_from_env, shutdown  # noqa: E402
-from pica_ti.nn.train import TrainConfig, train  # noqa: E402
+from pica_ti.nn.train import TrainConfig, config_from_file, train  # noqa: E402, F401 - config_from_file: tests
 
 
 #: what --finetune changes unless the options say otherwise: start from the shipped weights,
@@ -39,27 +39,6 @@ FINETUNE_DEFAULTS = dict(lr=2e-4, lr_final=5e-5, collision_w0=1.0, sequences=6, 
 FIELDS = ("iterations", "minutes", "seed", "latent", "steps", "levels", "sequences", "frames", "lr", "max_rollout",
           "motion_jitter", "lr_final", "collision_w0", "init", "loss", "correct_clusters", "correct_smooth",
           "correct_sweeps", "threads", "batch", "phenotype_jitter", "garment_jitter", "drop_features", "pool_seed")
-
-
-def config_from_file(path: str) -> dict:
-    """TrainConfig fields from a JSON file: a run's NAME.json (its "train_config") or a plain
-    object of fields; PicaError naming the file and any field TrainConfig does not have."""
-    import json
-
-    p = Path(path)
-    try:
-        data = json.loads(p.read_text())
-    except (OSError, ValueError) as exc:
-        raise PicaError(f"{p}: cannot read a JSON training config ({exc})") from None
-    data = data.get("train_config", data) if isinstance(data, dict) else data
-    if not isinstance(data, dict):
-        raise PicaError(f"{p}: expected a JSON object of TrainConfig fields")
-    known = set(TrainConfig().to_json())
-    bad = sorted(set(data) - known)
-    if bad:
-        raise PicaError(f"{p}: unknown training setting(s) {', '.join(bad)} (TrainConfig has {', '.join(sorted(known))})")
-    d = TrainConfig()
-    return {k: (tuple(v) if isinstance(getattr(d, k), tuple) and isinstance(v, list) else v) for k, v in data.items()}
 
 
 def main(argv=None) -> int:

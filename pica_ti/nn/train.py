@@ -139,6 +139,25 @@ class TrainConfig:
 RUNTIME_FIELDS = ("minutes", "threads")
 
 
+def config_from_file(path: str) -> dict:
+    """TrainConfig fields from a JSON file: a run's NAME.json (its "train_config") or a plain
+    object of fields; PicaError naming the file and any field TrainConfig does not have."""
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, ValueError) as exc:
+        raise PicaError(f"{p}: cannot read a JSON training config ({exc})") from None
+    data = data.get("train_config", data) if isinstance(data, dict) else data
+    if not isinstance(data, dict):
+        raise PicaError(f"{p}: expected a JSON object of TrainConfig fields")
+    known = set(TrainConfig().to_json())
+    bad = sorted(set(data) - known)
+    if bad:
+        raise PicaError(f"{p}: unknown training setting(s) {', '.join(bad)} (TrainConfig has {', '.join(sorted(known))})")
+    d = TrainConfig()
+    return {k: (tuple(v) if isinstance(getattr(d, k), tuple) and isinstance(v, list) else v) for k, v in data.items()}
+
+
 def sample_material(rng: np.random.Generator) -> Material:
     """Physical parameters log-uniform over the trained ranges; damping and friction fixed
     near the scenes' values (they are not network inputs)."""

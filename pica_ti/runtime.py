@@ -26,6 +26,11 @@ ENV_PRECISION = "PICA_TI_PRECISION"
 ENV_THREADS = "PICA_TI_THREADS"
 ENV_CLOTH_LOOPS = "PICA_TI_CLOTH_LOOPS"
 ENV_BLAS_THREADS = "PICA_TI_BLAS_THREADS"
+ENV_FUSED_SOLVE_MAX = "PICA_TI_FUSED_SOLVE_MAX"
+#: the default of $PICA_TI_FUSED_SOLVE_MAX: below this many vertices a whole PCG solve in one
+#: serial launch beat the parallel blocks on this project's 2-core VM (2.9x at 787 vertices,
+#: even at 4,879); on a GPU the solve is never fused
+FUSED_SOLVE_MAX_VERTICES = 4000
 
 
 @dataclass(frozen=True)
@@ -78,6 +83,18 @@ def cloth_loops_serial() -> bool:
     if mode not in ("parallel", "serial"):
         raise PicaError(f"${ENV_CLOTH_LOOPS} must be 'parallel' or 'serial', got {mode!r}")
     return mode == "serial" and ensure().arch == "cpu"
+
+
+def fused_solve(num_vertices: int) -> bool:
+    """Whether a garment of ``num_vertices`` runs each block-Jacobi PCG solve of the classical
+    stepper as one serial launch (``pcg_fused`` in pica_ti/kernels/energy.py) instead of
+    blocks of parallel loops: on a CPU when it has at most ``$PICA_TI_FUSED_SOLVE_MAX``
+    vertices (default FUSED_SOLVE_MAX_VERTICES; 0 never), on a GPU never."""
+    value = os.environ.get(ENV_FUSED_SOLVE_MAX, "").strip()
+    if value and not value.isdigit():
+        raise PicaError(f"${ENV_FUSED_SOLVE_MAX} must be a vertex count >= 0 (0: never fuse), got {value!r}")
+    limit = int(value) if value else FUSED_SOLVE_MAX_VERTICES
+    return ensure().arch == "cpu" and num_vertices <= limit
 
 
 def limit_blas_threads() -> int | None:

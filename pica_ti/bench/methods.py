@@ -30,6 +30,10 @@ METHODS = {
     "classical-direct": Method("classical", dict(linear_solver="direct"), "implicit direct n8"),
     "classical-n3": Method("classical", dict(newton_iters=3, first_pass_iters=1, cg_iters=64),
                            "implicit n3 cg64 (first pass 1)"),
+    # the cheapest setting at the reference's quality (one-step error <= 0.3 mm) on the default
+    # skirt once the solve was fused (session 14): n4 f2 read 0.34 mm, n5 f2 0.25, n6 f2 0.21
+    "classical-n5": Method("classical", dict(newton_iters=5, first_pass_iters=2, cg_iters=64),
+                           "implicit n5 cg64 (first pass 2)"),
     "classical-n3-cg96": Method("classical", dict(newton_iters=3, cg_iters=96), "implicit n3 cg100"),
     "classical-n2": Method("classical", dict(newton_iters=2, first_pass_iters=1, cg_iters=64),
                            "implicit n2 cg64 (first pass 1)"),
@@ -77,12 +81,12 @@ METHODS = {
 }
 
 #: what tools/compare.py runs unless told otherwise
-COMPARE_DEFAULT = ("reference", "classical", "classical-n3", "classical-n2", "classical-n1", "classical-2grid",
-                   "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
+COMPARE_DEFAULT = ("reference", "classical", "classical-n5", "classical-n3", "classical-n2", "classical-n1",
+                   "classical-2grid", "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
                    "jacobi+cycle", "jacobi+cycle4", "jacobi+c128", "skinned")
 #: the cloth benchmark's rows (after the reference), in order
-BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-pcg2",
-                 "classical-n3", "classical-n3-pcg2", "classical-direct", "explicit",
+BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-n5",
+                 "classical-pcg2", "classical-n3", "classical-n3-pcg2", "classical-direct", "explicit",
                  "classical-2grid", "neural+cycle", "neural+c128", "neural", "neural-compiled", "neural-raw",
                  "neural+n1")
 #: the pica_ti rows of the Newton side-by-side (body-free, classical only)

@@ -215,31 +215,32 @@ class ImplicitEulerStepper(Stepper):
         K.pin()
         E = K.energy()
         for it in range(iters):
-            K.update_gradient(free_only=True)
-            K.update_hessian()
-            if self.linear_solver == "direct":
-                ok = K.direct()
-                if not ok:  # a failed factorisation falls back to CG for this iteration
-                    rep.cg += K.pcg(self.cg_iters, self.cg_tol)
-            elif self.linear_solver == "pcg2":
-                # assembled for every Hessian: reusing the pass's first one (any fixed SPD
-                # preconditioner keeps CG exact) gave back most of the saved iterations
-                # (787-vertex skirt: 5800 CG iterations against 3419 fresh and 6390 without)
-                rep.cg += K.pcg(self.cg_iters, self.cg_tol, self._coarse(K))
+            if self.linear_solver == "pcg":
+                its, gdx, step_max = K.newton_direction(self.cg_iters, self.cg_tol)
+                rep.cg += its
             else:
-                rep.cg += K.pcg(self.cg_iters, self.cg_tol)
-            gdx, step_max = K.dir_stats()
+                K.update_gradient(free_only=True)
+                K.update_hessian()
+                if self.linear_solver == "direct":
+                    ok = K.direct()
+                    if not ok:  # a failed factorisation falls back to CG for this iteration
+                        rep.cg += K.pcg(self.cg_iters, self.cg_tol)
+                else:
+                    # assembled for every Hessian: reusing the pass's first one (any fixed SPD
+                    # preconditioner keeps CG exact) gave back most of the saved iterations
+                    # (787-vertex skirt: 5800 CG iterations against 3419 fresh and 6390 without)
+                    rep.cg += K.pcg(self.cg_iters, self.cg_tol, self._coarse(K))
+                gdx, step_max = K.dir_stats()
+                K.save_x0()
             rep.newton += 1
             if not gdx < 0:  # not a descent direction (should not happen with a PSD Hessian)
                 break
-            K.save_x0()
             if DEBUG:
                 print(f"  newton {it}: E={E:.6e} g.dx={gdx:.3e} |dx|max={step_max:.3e}")
             alpha = 1.0
             accepted = False
             for _ in range(30):
-                K.trial(alpha)
-                E_new = K.energy()
+                E_new = K.trial_energy(alpha)
                 if E_new <= E + 1e-4 * alpha * gdx:
                     accepted = True
                     break
@@ -251,7 +252,7 @@ class ImplicitEulerStepper(Stepper):
                 break
             E = E_new
             if DEBUG:
-                print(f"    alpha={alpha} step={alpha*step_max:.2e} cg={K.cg[3]}")
+                print(f"    alpha={alpha} step={alpha*step_max:.2e} cg={rep.cg}")
             if alpha * step_max < self.tol:
                 break
         rep.energy = E

@@ -96,10 +96,11 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             k = k_shear * ku
         return k
 
-    @ti.kernel
-    def energy(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
-               hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf,
-               cact: If, clam: Sf):
+    @ti.func
+    def energy_f(ns, nh, n, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(),
+                 spr_kind: ti.template(), hin: ti.template(), hin_rest: ti.template(), hin_k: ti.template(),
+                 mass: ti.template(), x: ti.template(), xt: ti.template(), xtil: ti.template(), cp: ti.template(),
+                 cn: ti.template(), cw: ti.template(), cact: ti.template(), clam: ti.template()):
         for k in ti.static(range(8)):
             acc[k][None] = 0.0
         dt = par[P_DT]
@@ -140,10 +141,19 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             acc[4][None] += ti.cast(0.5 * par[P_BENDING] * hin_k[h] * (th - hin_rest[h]) ** 2, ti.f64)
 
     @ti.kernel
-    def gradient(ns: ti.i32, nh: ti.i32, n: ti.i32, free_only: ti.i32, par: Sf, spr: I2, spr_L: Sf,
-                 spr_k: Sf, spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, pinned: If, vptr: If,
-                 vslot: If, slot_v: Vf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf,
-                 grad: Vf):
+    def energy(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If, hin: I4,
+               hin_rest: Sf, hin_k: Sf, mass: Sf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If,
+               clam: Sf):
+        energy_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, x, xt, xtil, cp, cn, cw,
+                 cact, clam)
+
+    @ti.func
+    def gradient_f(ns, nh, n, free_only, par: ti.template(), spr: ti.template(), spr_L: ti.template(),
+                   spr_k: ti.template(), spr_kind: ti.template(), hin: ti.template(), hin_rest: ti.template(),
+                   hin_k: ti.template(), mass: ti.template(), pinned: ti.template(), vptr: ti.template(),
+                   vslot: ti.template(), slot_v: ti.template(), x: ti.template(), xt: ti.template(),
+                   xtil: ti.template(), cp: ti.template(), cn: ti.template(), cw: ti.template(), cact: ti.template(),
+                   clam: ti.template(), grad: ti.template()):
         dt = par[P_DT]
         ti.loop_config(serialize=serial)
         for e in range(ns):
@@ -186,6 +196,13 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             if free_only != 0 and pinned[v] != 0:
                 g = ti.Vector.zero(real, 3)
             grad[v] = g
+
+    @ti.kernel
+    def gradient(ns: ti.i32, nh: ti.i32, n: ti.i32, free_only: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf,
+                 spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If,
+                 slot_v: Vf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf):
+        gradient_f(ns, nh, n, free_only, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, pinned, vptr,
+                   vslot, slot_v, x, xt, xtil, cp, cn, cw, cact, clam, grad)
 
     @ti.func
     def spring_block(e, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(),
@@ -248,10 +265,13 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             out = (B + 1e-9 * tr * I3).inverse()
         return out
 
-    @ti.kernel
-    def hessian(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
-                hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, Hs: Mf, hg: Vf,
-                hc: Sf, D: Mf, Pinv: Mf, x: Vf, xt: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf):
+    @ti.func
+    def hessian_f(ns, nh, n, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(),
+                  spr_kind: ti.template(), hin: ti.template(), hin_k: ti.template(), mass: ti.template(),
+                  pinned: ti.template(), vptr: ti.template(), vslot: ti.template(), slot_m: ti.template(),
+                  Hs: ti.template(), hg: ti.template(), hc: ti.template(), D: ti.template(), Pinv: ti.template(),
+                  x: ti.template(), xt: ti.template(), cp: ti.template(), cn: ti.template(), cw: ti.template(),
+                  cact: ti.template(), clam: ti.template()):
         ti.loop_config(serialize=serial)
         for e in range(ns):
             H = spring_block(e, par, spr, spr_L, spr_k, spr_kind, x, xt)
@@ -274,6 +294,13 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             for k in range(vptr[v], vptr[v + 1]):
                 B += slot_m[vslot[k]]
             Pinv[v] = block_inverse(B, pinned[v])
+
+    @ti.kernel
+    def hessian(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If, hin: I4,
+                hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, Hs: Mf, hg: Vf, hc: Sf, D: Mf,
+                Pinv: Mf, x: Vf, xt: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf):
+        hessian_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, Hs, hg,
+                  hc, D, Pinv, x, xt, cp, cn, cw, cact, clam)
 
     @ti.kernel
     def jacobi_dir(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
@@ -426,6 +453,126 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             ti.loop_config(serialize=serial)
             for v in range(n):
                 p[v] = z[v] + ti.cast(beta, real) * p[v]
+
+    @ti.func
+    def matvec_nested(ns, nh, n, spr: ti.template(), Hs: ti.template(), hin: ti.template(), hg: ti.template(),
+                      hc: ti.template(), pinned: ti.template(), D: ti.template(), p: ti.template(),
+                      y: ti.template()):
+        """``matvec`` for a caller that is already inside a serial loop: the same slots and
+        sums, returning p . y (f64) instead of reducing into a field."""
+        # serial, so each element adds into its vertices directly: no slots, no gather
+        for v in range(n):
+            y[v] = D[v] @ p[v]
+        for e in range(ns):
+            i, j = spr[e][0], spr[e][1]
+            s = Hs[e] @ (p[i] - p[j])
+            y[i] += s
+            y[j] -= s
+        for h in range(nh):
+            ids = hin[h]
+            c = hc[h] * (hg[4 * h].dot(p[ids[0]]) + hg[4 * h + 1].dot(p[ids[1]])
+                         + hg[4 * h + 2].dot(p[ids[2]]) + hg[4 * h + 3].dot(p[ids[3]]))
+            for w in ti.static(range(4)):
+                y[ids[w]] += c * hg[4 * h + w]
+        pAp = ti.cast(0.0, ti.f64)
+        for v in range(n):
+            if pinned[v] != 0:
+                y[v] = ti.Vector.zero(real, 3)
+            pAp += ti.cast(p[v].dot(y[v]), ti.f64)
+        return pAp
+
+    @ti.func
+    def pcg_fused_f(ns, nh, n, max_iter, tol2, spr: ti.template(), Hs: ti.template(), hin: ti.template(),
+                    hg: ti.template(), hc: ti.template(), pinned: ti.template(), D: ti.template(), Pinv: ti.template(),
+                    grad: ti.template(), p: ti.template(), Ap: ti.template(), dx: ti.template(), r: ti.template(),
+                    z: ti.template(), x: ti.template(), x0: ti.template(), cg: ti.template()):
+        """The whole block-Jacobi PCG solve in one launch on one thread (pcg_start plus up
+        to max_iter iterations of pcg_block's recurrences), then dir_stats and x0 = x.
+        On a small garment a parallel loop's dispatch (150-250 us here) costs more than the
+        loop, so one serial launch per solve beats ceil(max_iter / CG_BLOCK) launches of
+        five parallel loops each. cg = (r.z, r0.r0, grad . dx, iterations, max |dx|)."""
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            rz = ti.cast(0.0, ti.f64)
+            rr0 = ti.cast(0.0, ti.f64)
+            for v in range(n):
+                rv = -grad[v]
+                zv = Pinv[v] @ rv
+                r[v] = rv
+                z[v] = zv
+                p[v] = zv
+                dx[v] = ti.Vector.zero(real, 3)
+                rz += ti.cast(rv.dot(zv), ti.f64)
+                rr0 += ti.cast(rv.dot(rv), ti.f64)
+            it = 0
+            if rr0 > 0.0:
+                while it < max_iter:
+                    pAp = matvec_nested(ns, nh, n, spr, Hs, hin, hg, hc, pinned, D, p, Ap)
+                    if pAp <= 0.0:
+                        break
+                    alpha = ti.cast(rz / pAp, real)
+                    it += 1
+                    rz_new = ti.cast(0.0, ti.f64)
+                    rr = ti.cast(0.0, ti.f64)
+                    for v in range(n):
+                        dx[v] += alpha * p[v]
+                        rv = r[v] - alpha * Ap[v]
+                        zv = Pinv[v] @ rv
+                        r[v] = rv
+                        z[v] = zv
+                        rz_new += ti.cast(rv.dot(zv), ti.f64)
+                        rr += ti.cast(rv.dot(rv), ti.f64)
+                    if rr <= tol2 * rr0:
+                        break
+                    beta = ti.cast(0.0, real)
+                    if rz > 0.0:
+                        beta = ti.cast(rz_new / rz, real)
+                        rz = rz_new
+                    for v in range(n):
+                        p[v] = z[v] + beta * p[v]
+            gdx = ti.cast(0.0, ti.f64)
+            dmax = ti.cast(0.0, ti.f64)
+            for v in range(n):
+                gdx += ti.cast(grad[v].dot(dx[v]), ti.f64)
+                dmax = ti.max(dmax, ti.cast(dx[v].norm(), ti.f64))
+                x0[v] = x[v]
+            cg[0] = rz
+            cg[1] = rr0
+            cg[2] = gdx
+            cg[3] = ti.cast(it, ti.f64)
+            cg[4] = dmax
+
+    @ti.kernel
+    def pcg_fused(ns: ti.i32, nh: ti.i32, n: ti.i32, max_iter: ti.i32, tol2: ti.f64, spr: I2, Hs: Mf, hin: I4,
+                  hg: Vf, hc: Sf, pinned: If, D: Mf, Pinv: Mf, grad: Vf, p: Vf, Ap: Vf, dx: Vf, r: Vf, z: Vf, x: Vf,
+                  x0: Vf, cg: Df):
+        pcg_fused_f(ns, nh, n, max_iter, tol2, spr, Hs, hin, hg, hc, pinned, D, Pinv, grad, p, Ap, dx, r, z, x, x0, cg)
+
+    @ti.kernel
+    def newton_fused(ns: ti.i32, nh: ti.i32, n: ti.i32, max_iter: ti.i32, tol2: ti.f64, par: Sf, spr: I2,
+                     spr_L: Sf, spr_k: Sf, spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, pinned: If,
+                     vptr: If, vslot: If, slot_v: Vf, slot_m: Mf, Hs: Mf, hg: Vf, hc: Sf, D: Mf, Pinv: Mf, x: Vf,
+                     xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, p: Vf, Ap: Vf, dx: Vf,
+                     r: Vf, z: Vf, x0: Vf, cg: Df):
+        """One Newton direction in one launch: the free gradient, the PSD Hessian and its
+        block-Jacobi inverse at x, then ``pcg_fused_f``. Kernel arguments cost about 10 us
+        each to pass here, so one launch of 38 beats five of 4 to 28."""
+        gradient_f(ns, nh, n, 1, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, pinned, vptr, vslot,
+                   slot_v, x, xt, xtil, cp, cn, cw, cact, clam, grad)
+        hessian_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, Hs, hg,
+                  hc, D, Pinv, x, xt, cp, cn, cw, cact, clam)
+        pcg_fused_f(ns, nh, n, max_iter, tol2, spr, Hs, hin, hg, hc, pinned, D, Pinv, grad, p, Ap, dx, r, z, x, x0, cg)
+
+    @ti.kernel
+    def trial_energy(n: ti.i32, alpha: ti.f64, x0: Vf, dx: Vf, ns: ti.i32, nh: ti.i32, par: Sf, spr: I2,
+                     spr_L: Sf, spr_k: Sf, spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, x: Vf, xt: Vf,
+                     xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf):
+        """x = x0 + alpha dx, then the energy terms at x into acc (``trial`` and ``energy``)."""
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            x[v] = x0[v] + ti.cast(alpha, real) * dx[v]
+        energy_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, x, xt, xtil, cp, cn, cw,
+                 cact, clam)
 
     A2 = ti.types.ndarray(dtype=real, ndim=2)
 
@@ -591,7 +738,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
 
     return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
                 galerkin_values=galerkin_values, galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start,
-                pcg_block=pcg_block, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
+                pcg_block=pcg_block, pcg_fused=pcg_fused, newton_fused=newton_fused,
+                trial_energy=trial_energy, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
 
 
@@ -640,9 +788,11 @@ class ClothKernels:
     """Taichi state of one garment: topology, step inputs, solver buffers (ndarrays).
 
     Build once per garment and reuse every step; kernels are shared by all garments.
-    serial: run the kernels' loops on one thread (None: the runtime setting)."""
+    serial: run the kernels' loops on one thread (None: the runtime setting). fused: run each
+    block-Jacobi PCG solve and Newton direction as one serial launch (None:
+    :func:`pica_ti.runtime.fused_solve` for this garment's size)."""
 
-    def __init__(self, model, serial: bool | None = None):
+    def __init__(self, model, serial: bool | None = None, fused: bool | None = None):
         cfg = runtime.ensure()
         self.k = _kernels(serial)
         self.np_real = cfg.numpy_dtype
@@ -688,7 +838,9 @@ class ClothKernels:
         self.Hs, self.hg, self.hc = M(E + S), V(4 * H), Sc(H)
         self.D, self.Pinv = M(N), M(N)
         self.r, self.z, self.p, self.Ap, self.dx = V(N), V(N), V(N), V(N), V(N)
-        self.cg = ti.ndarray(ti.f64, shape=4)
+        self.cg = ti.ndarray(ti.f64, shape=5)
+        #: each PCG solve in one serial launch (runtime.fused_solve)
+        self.fused = runtime.fused_solve(N) if fused is None else bool(fused)
         self._inputs = np.zeros((max(N, 1), INPUT_COLUMNS), nr)  # set_inputs' packed host buffer
         self.set_params(material_params(model))
 
@@ -811,6 +963,9 @@ class ClothKernels:
         Jacobi, plus the cluster-space solve of ``coarse`` (its inverse set for this Hessian)
         when given. Returns the number of iterations used."""
         red = self.k["red"]
+        if coarse is None and self.fused:
+            self._pcg_fused(max_iter, rel_tol, self.x)  # x0 := x is then a copy onto itself
+            return int(self.cg[3])
         if coarse is None:
             self.k["pcg_start"](self.N, self.grad, self.Pinv, self.r, self.z, self.p, self.dx)
         else:
@@ -820,7 +975,7 @@ class ClothKernels:
         rz, rr0 = float(red[1][None]), float(red[2][None])
         if rr0 == 0.0:
             return 0
-        self.cg.from_numpy(np.array([rz, rr0, 0.0, 0.0]))
+        self.cg.from_numpy(np.array([rz, rr0, 0.0, 0.0, 0.0]))
         done = 0
         while done < max_iter:
             if coarse is None:
@@ -836,6 +991,39 @@ class ClothKernels:
             if self.cg[2] != 0.0:
                 break
         return int(self.cg[3])
+
+    def _pcg_fused(self, max_iter: int, rel_tol: float, x0) -> None:
+        self.k["pcg_fused"](self.NS, self.H, self.N, int(max_iter), rel_tol * rel_tol, self.spr, self.Hs, self.hin,
+                            self.hg, self.hc, self.pinned, self.D, self.Pinv, self.grad, self.p, self.Ap, self.dx,
+                            self.r, self.z, self.x, x0, self.cg)
+
+    def newton_direction(self, max_iter: int, rel_tol: float) -> tuple[int, float, float]:
+        """One Newton direction at the current x: :meth:`update_gradient` (free rows),
+        :meth:`update_hessian`, :meth:`pcg` (block Jacobi), :meth:`dir_stats` and
+        :meth:`save_x0`, in one launch where the solve is fused (``self.fused``). Returns
+        (CG iterations, grad . dx in J, max |dx| in m); ``self.dx`` holds the direction."""
+        if not self.fused:
+            self.update_gradient(free_only=True)
+            self.update_hessian()
+            its = self.pcg(max_iter, rel_tol)
+            gdx, step_max = self.dir_stats()
+            self.save_x0()
+            return its, gdx, step_max
+        self.k["newton_fused"](self.NS, self.H, self.N, int(max_iter), rel_tol * rel_tol, self.par, self.spr,
+                               self.spr_L, self.spr_k, self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass,
+                               self.pinned, self.vptr, self.vslot, self.slot_v, self.slot_m, self.Hs, self.hg,
+                               self.hc, self.D, self.Pinv, self.x, self.xt, self.xtil, self.cp, self.cn, self.cw,
+                               self.cact, self.clam, self.grad, self.p, self.Ap, self.dx, self.r, self.z, self.x0,
+                               self.cg)
+        cg = self.cg.to_numpy()
+        return int(cg[3]), float(cg[2]), float(cg[4])
+
+    def trial_energy(self, alpha: float) -> float:
+        """x = x0 + alpha dx (:meth:`trial`), then the total potential there in J, in one launch."""
+        self.k["trial_energy"](self.N, float(alpha), self.x0, self.dx, self.NS, self.H, self.par, self.spr, self.spr_L,
+                               self.spr_k, self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass, self.x,
+                               self.xt, self.xtil, self.cp, self.cn, self.cw, self.cact, self.clam)
+        return float(np.array([a[None] for a in self.k["acc"]]).sum())  # as energy() sums
 
     def direct(self) -> int:
         """Solve H dx = -grad by sparse Cholesky (Taichi's Eigen LLT); the pattern is analysed

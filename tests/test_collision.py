@@ -249,6 +249,32 @@ def test_update_follows_a_moving_body():
     assert np.allclose(r0["normal"][f] @ R.T, r1["normal"][f], atol=1e-4)
 
 
+def test_an_update_to_the_same_vertices_keeps_the_grid_and_a_new_one_rebuilds(monkeypatch):
+    # a step starts on the body the previous step ended on: that update is skipped, and only
+    # that one (the moved body after it must still be rebuilt, also when the array the
+    # caller passed was changed in place)
+    from pica_ti.kernels import collision as C
+
+    V, F = perturbed_sphere(seed=4)
+    P = query_points(V, F, seed=5)
+    builds = []
+    real = C._k_faces
+    monkeypatch.setattr(C, "_k_faces", lambda *a: builds.append(1) or real(*a))
+    col = BodyCollider(F, len(V))
+    W = V.copy()
+    col.update(W)
+    col.update(V.copy())
+    assert len(builds) == 1
+    W += np.array([0.05, -0.02, 0.03])  # in place: the collider kept its own copy
+    col.update(W)
+    assert len(builds) == 2
+    fresh = BodyCollider(F, len(V))
+    fresh.update(W)
+    a, b = col.query(P, 0.1), fresh.query(P, 0.1)
+    assert np.array_equal(a["face"], b["face"]) and (a["face"] >= 0).any()
+    assert np.array_equal(a["point"], b["point"], equal_nan=True)
+
+
 def test_query_grows_buffers_and_handles_empty():
     V, F = icosphere(2, 0.3)
     col = BodyCollider(F, len(V))

@@ -573,7 +573,8 @@ class BodyCollider:
         return None if self._grid is None else self._grid[1]
 
     def update(self, vertices) -> None:
-        """Set the body's vertex positions for this frame and rebuild normals and the grid.
+        """Set the body's vertex positions for this frame and rebuild normals and the grid
+        (nothing to do when they equal the last update's).
 
         ``vertices`` (V,3) numpy array or torch tensor, metres. Computes unit face normals,
         area-weighted unit vertex normals, angle-weighted vertex pseudo-normals, and the
@@ -581,6 +582,10 @@ class BodyCollider:
         """
         v = checked_points("vertices", vertices, rows=self.num_vertices, err=MeshError)
         self._check_runtime()
+        if self._grid is not None and np.array_equal(v, self._last_vertices):
+            # the same frame again (a step starts on the body the last one ended on): the
+            # normals and grid are already these
+            return
         if self._h0 is None:
             if self.cell_size_arg is not None:
                 self._h0 = self.cell_size_arg

@@ -403,6 +403,18 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                  vptr: If, vslot: If, slot_v: Vf, D: Mf, p: Vf, y: Vf):
         matvec(ns, nh, n, spr, Hs, hin, hg, hc, pinned, vptr, vslot, slot_v, D, p, y)
 
+    @ti.func
+    def start_vertex(v, grad: ti.template(), Pinv: ti.template(), r: ti.template(), z: ti.template(),
+                     p: ti.template(), dx: ti.template()):
+        """PCG's start at vertex v: r = -grad, z = Pinv r, p = z, dx = 0; returns (r.z, r.r)."""
+        rv = -grad[v]
+        zv = Pinv[v] @ rv
+        r[v] = rv
+        z[v] = zv
+        p[v] = zv
+        dx[v] = ti.Vector.zero(real, 3)
+        return ti.cast(rv.dot(zv), ti.f64), ti.cast(rv.dot(rv), ti.f64)
+
     @ti.kernel
     def pcg_start(n: ti.i32, grad: Vf, Pinv: Mf, r: Vf, z: Vf, p: Vf, dx: Vf):
         """r = -grad, z = Pinv r, p = z, dx = 0; red[1] = r.z, red[2] = r.r."""
@@ -410,14 +422,9 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         red[2][None] = 0.0
         ti.loop_config(serialize=serial)
         for v in range(n):
-            rv = -grad[v]
-            zv = Pinv[v] @ rv
-            r[v] = rv
-            z[v] = zv
-            p[v] = zv
-            dx[v] = ti.Vector.zero(real, 3)
-            red[1][None] += ti.cast(rv.dot(zv), ti.f64)
-            red[2][None] += ti.cast(rv.dot(rv), ti.f64)
+            rz, rr = start_vertex(v, grad, Pinv, r, z, p, dx)
+            red[1][None] += rz
+            red[2][None] += rr
 
     @ti.kernel
     def pcg_block(ns: ti.i32, nh: ti.i32, n: ti.i32, tol2: ti.f64, spr: I2, Hs: Mf, hin: I4, hg: Vf, hc: Sf,
@@ -496,14 +503,9 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             rz = ti.cast(0.0, ti.f64)
             rr0 = ti.cast(0.0, ti.f64)
             for v in range(n):
-                rv = -grad[v]
-                zv = Pinv[v] @ rv
-                r[v] = rv
-                z[v] = zv
-                p[v] = zv
-                dx[v] = ti.Vector.zero(real, 3)
-                rz += ti.cast(rv.dot(zv), ti.f64)
-                rr0 += ti.cast(rv.dot(rv), ti.f64)
+                a, b = start_vertex(v, grad, Pinv, r, z, p, dx)
+                rz += a
+                rr0 += b
             it = 0
             if rr0 > 0.0:
                 while it < max_iter:
@@ -961,7 +963,8 @@ class ClothKernels:
         """Solve H dx = -grad (both at the current x, after the gradient and Hessian kernels)
         by preconditioned CG; the result stays in ``self.dx``. The preconditioner is block
         Jacobi, plus the cluster-space solve of ``coarse`` (its inverse set for this Hessian)
-        when given. Returns the number of iterations used."""
+        when given. Block Jacobi on a fused garment (``self.fused``) is one serial launch,
+        otherwise launches of CG_BLOCK iterations. Returns the number of iterations used."""
         red = self.k["red"]
         if coarse is None and self.fused:
             self._pcg_fused(max_iter, rel_tol, self.x)  # x0 := x is then a copy onto itself

@@ -151,23 +151,23 @@ def test_a_rejected_smoothing_step_leaves_the_last_accepted_point():
     it stops without moving."""
     m, K, inputs, x = case(seed=5)
     K.set_inputs(inputs)
-    real = K.energy
+    real = K.trial_energy  # the smoother's line search evaluates its trials with it
     calls = {"n": 0, "reject_after": None}
 
-    def energy(y=None):
+    def trial_energy(alpha):
         calls["n"] += 1
-        e = real(y)
+        e = real(alpha)
         after = calls["reject_after"]
         return e + 1.0 if after is not None and calls["n"] > after else e  # later trials look worse
 
-    K.energy = energy
+    K.trial_energy = trial_energy
     try:
         one = _smooth_steps(K, x, 1)  # one accepted step: count the energies it took
         held = K.get_x()
         calls["reject_after"], calls["n"] = calls["n"], 0
         y = _smooth_steps(K, x, 3)  # the same step, then every trial of the second is rejected
     finally:
-        K.energy = real
+        K.trial_energy = real
     np.testing.assert_array_equal(y, one)
     np.testing.assert_array_equal(K.get_x(), held)  # not a rejected trial point
     assert np.abs(one - x).max() > 1e-6  # the accepted step did move

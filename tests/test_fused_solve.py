@@ -1,6 +1,7 @@
-"""The fused solve (one serial launch per PCG solve and per Newton direction) against the
-blocked parallel PCG it replaces on small garments, and both against the sparse Cholesky
-solve of the same Hessian. In the precision users run (f32 by default)."""
+"""The fused launches: the solve (one serial launch per PCG solve and per Newton direction)
+against the blocked parallel PCG it replaces on small garments, and both against the sparse
+Cholesky solve of the same Hessian; the line search's and the smoother's one-launch steps
+against the launches they replace. In the precision users run (f32 by default)."""
 import numpy as np
 import pytest
 
@@ -94,6 +95,20 @@ def test_trial_energy_is_trial_then_energy(step_case):
         K.trial(0.5)
         assert np.array_equal(K.x.to_numpy(), x_half)
         assert e == K.energy()
+
+
+def test_jacobi_direction_is_gradient_jacobi_dir_and_x0_in_one(step_case):
+    # the two-grid smoother's step: the same arithmetic as the three launches it replaces
+    model, inputs, x = step_case
+    A, B = _kernels(model, inputs, x, True), _kernels(model, inputs, x, True)
+    slope = A.jacobi_direction()
+    B.update_gradient(True)
+    slope_b = B.update_jacobi_dir()
+    B.save_x0()
+    assert slope < 0 and slope == slope_b
+    for name in ("grad", "dx", "x0"):
+        assert np.array_equal(getattr(A, name).to_numpy(), getattr(B, name).to_numpy()), name
+    assert np.abs(A.dx.to_numpy()).max() > 0
 
 
 def test_a_fused_classical_step_lands_where_the_blocked_one_does(step_case, tiny_setup, monkeypatch):

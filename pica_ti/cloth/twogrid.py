@@ -271,15 +271,12 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
     x_in = K.get_x()  # x as the kernels hold it
     E0 = K.energy()
     for _ in range(steps):
-        K.update_gradient(True)
-        slope = K.update_jacobi_dir()
+        slope = K.jacobi_direction()  # the free gradient, the direction and x0 = x, one launch
         if not (np.isfinite(slope) and slope < 0):
             break
-        K.save_x0()
         alpha, moved = 1.0, False
         for _ in range(8):
-            K.trial(alpha)
-            E = K.energy()
+            E = K.trial_energy(alpha)
             if E <= E0 + 1e-4 * alpha * slope:
                 E0, moved = E, True
                 break

@@ -302,10 +302,12 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         hessian_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, Hs, hg,
                   hc, D, Pinv, x, xt, cp, cn, cw, cact, clam)
 
-    @ti.kernel
-    def jacobi_dir(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
-                   hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, x: Vf, xt: Vf,
-                   cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, dx: Vf):
+    @ti.func
+    def jacobi_dir_f(ns, nh, n, par: ti.template(), spr: ti.template(), spr_L: ti.template(), spr_k: ti.template(),
+                     spr_kind: ti.template(), hin: ti.template(), hin_k: ti.template(), mass: ti.template(),
+                     pinned: ti.template(), vptr: ti.template(), vslot: ti.template(), slot_m: ti.template(),
+                     x: ti.template(), xt: ti.template(), cp: ti.template(), cn: ti.template(), cw: ti.template(),
+                     cact: ti.template(), clam: ti.template(), grad: ti.template(), dx: ti.template()):
         """dx = -Pinv grad from the diagonal blocks alone (what ``hessian`` gives Pinv, without
         writing the off-diagonal data); red[0] = grad . dx."""
         ti.loop_config(serialize=serial)
@@ -325,6 +327,27 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             d = -(block_inverse(B, pinned[v]) @ grad[v])
             dx[v] = d
             red[0][None] += ti.cast(grad[v].dot(d), ti.f64)
+
+    @ti.kernel
+    def jacobi_dir(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf, spr_kind: If,
+                   hin: I4, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If, slot_m: Mf, x: Vf, xt: Vf,
+                   cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, dx: Vf):
+        jacobi_dir_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, x,
+                     xt, cp, cn, cw, cact, clam, grad, dx)
+
+    @ti.kernel
+    def jacobi_direction(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf,
+                         spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If,
+                         slot_v: Vf, slot_m: Mf, x: Vf, xt: Vf, xtil: Vf, cp: Vf, cn: Vf, cw: Vf, cact: If,
+                         clam: Sf, grad: Vf, dx: Vf, x0: Vf):
+        """``gradient`` (free rows), ``jacobi_dir`` and x0 = x in one launch (the smoother's step)."""
+        gradient_f(ns, nh, n, 1, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, pinned, vptr, vslot,
+                   slot_v, x, xt, xtil, cp, cn, cw, cact, clam, grad)
+        jacobi_dir_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, x,
+                     xt, cp, cn, cw, cact, clam, grad, dx)
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            x0[v] = x[v]
 
     @ti.kernel
     def galerkin_values(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf,
@@ -738,7 +761,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             cact[v] = ti.cast(src[v, 18] != 0.0, ti.i32)
             clam[v] = src[v, 19]
 
-    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir,
+    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction,
                 galerkin_values=galerkin_values, galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start,
                 pcg_block=pcg_block, pcg_fused=pcg_fused, newton_fused=newton_fused,
                 trial_energy=trial_energy, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
@@ -930,6 +953,15 @@ class ClothKernels:
         self.k["jacobi_dir"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k, self.spr_kind,
                              self.hin, self.hin_k, self.mass, self.pinned, self.vptr, self.vslot, self.slot_m, self.x,
                              self.xt, self.cp, self.cn, self.cw, self.cact, self.clam, self.grad, self.dx)
+        return float(self.k["red"][0][None])
+
+    def jacobi_direction(self) -> float:
+        """:meth:`update_gradient` (free rows), :meth:`update_jacobi_dir` and :meth:`save_x0` at
+        the current x in one launch; returns grad . dx (J)."""
+        self.k["jacobi_direction"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k,
+                                   self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass, self.pinned,
+                                   self.vptr, self.vslot, self.slot_v, self.slot_m, self.x, self.xt, self.xtil,
+                                   self.cp, self.cn, self.cw, self.cact, self.clam, self.grad, self.dx, self.x0)
         return float(self.k["red"][0][None])
 
     def jacobi_step(self, x=None) -> np.ndarray:

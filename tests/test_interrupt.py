@@ -51,7 +51,9 @@ def _start_and_signal(out, sig, delay):
 @pytest.mark.parametrize("seed", [0])
 def test_sigint_then_resume_equals_an_uninterrupted_run(uninterrupted, tmp_path, seed):
     out = tmp_path / "out"
-    delay = float(np.random.default_rng(seed).uniform(0.0, 2.0))
+    # within the 14 frames after the first checkpoint: about 1 s here since the classical
+    # solve was fused (session 14), when 2 s let the signal land after the run
+    delay = float(np.random.default_rng(seed).uniform(0.0, 0.5))
     rc, err = _start_and_signal(out, signal.SIGINT, delay)
     if rc == 0:
         pytest.skip(f"the run finished within {delay:.2f} s of its first checkpoint: nothing was interrupted")
@@ -69,7 +71,7 @@ def test_sigint_then_resume_equals_an_uninterrupted_run(uninterrupted, tmp_path,
 
 def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     out = tmp_path / "out"
-    delay = float(np.random.default_rng(5).uniform(0.0, 2.0))
+    delay = float(np.random.default_rng(5).uniform(0.0, 0.5))  # within the run, as above
     rc, _ = _start_and_signal(out, signal.SIGKILL, delay)
     if rc == 0:
         pytest.skip("the run finished before the kill")

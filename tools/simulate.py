@@ -8,6 +8,7 @@ SCENE is a YAML file or the name of one under scenes/ (``default``).
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -31,6 +32,7 @@ def main(argv=None) -> int:
     from pica_ti.errors import PicaError
     from pica_ti.sim.scene import load_scene
     from pica_ti.io import check_out_dir
+    from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
     from pica_ti.sim.rollout import run_scene, write_result
 
     try:
@@ -49,10 +51,23 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             print(f"interrupted: the frames done are kept in {ckpt}; run again with --resume", file=sys.stderr)
             return 130
-        write_result(res, args.out, args.per_frame or scene.output["per_frame"])
-        # only now: a kill while the results were written leaves the checkpoint to resume from
-        if ckpt.exists():
-            ckpt.unlink()
+        try:
+            # a Ctrl-C while the results are written waits until they are whole (a second one
+            # stops at once and leaves the checkpoint to resume from)
+            with StepBoundaries():
+                write_result(res, args.out, args.per_frame or scene.output["per_frame"])
+                # only now: a kill while the results were written leaves the checkpoint
+                if ckpt.exists():
+                    ckpt.unlink()
+        except ForcedInterrupt:
+            print(f"interrupted while writing the results in {args.out}, which are incomplete; the frames done "
+                  f"are kept in {ckpt}; run again with --resume", file=sys.stderr)
+            return 130
+        except KeyboardInterrupt:
+            print(f"interrupted after the results were written: {args.out} is complete", file=sys.stderr)
+        # the run is done: a Ctrl-C from here on (the summary, the interpreter's exit, where
+        # Python no longer turns it into KeyboardInterrupt) has nothing left to stop
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -183,3 +183,55 @@ def test_a_garments_own_stepper_wins_over_the_command_line_default(tmp_path):
     res = run_scene(load_scene(p), "classical", 2, progress=False)
     g = res.metrics["garments"]["skirt"]
     assert g["stepper"] == "skinned" and g["body_proxy_faces"] is None
+
+
+def _simulate_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("simulate_tool", ROOT / "tools" / "simulate.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("presses", [1, 2])
+def test_ctrl_c_while_the_results_are_written(tmp_path, monkeypatch, capsys, presses):
+    """One Ctrl-C while simulate.py writes its results waits for them: exit 0, the results
+    whole, the checkpoint gone. A second one stops at once: exit 130 with the checkpoint
+    kept to resume from. After the run a Ctrl-C is ignored."""
+    import os
+    import signal
+
+    from pica_ti.sim import rollout
+
+    p = tmp_path / "bare.yaml"
+    # 12 frames: one checkpoint (frame 10) to keep
+    p.write_text(yaml.safe_dump({"body": {"topology": "notoes_collapse3pc"}, "motion": {"name": "squat"},
+                                 "simulation": {"frames": 12}}))
+    real = rollout.write_result
+
+    def interrupted_write(res, out, fmt):
+        for _ in range(presses):
+            os.kill(os.getpid(), signal.SIGINT)  # as Ctrl-C would, in the middle of the writing
+        real(res, out, fmt)
+
+    monkeypatch.setattr(rollout, "write_result", interrupted_write)
+    old = signal.getsignal(signal.SIGINT)
+    try:
+        try:
+            rc = _simulate_module().main([str(p), "--out", str(tmp_path / "o"), "--quiet"])
+        except KeyboardInterrupt:  # escaping here would stop the whole test session
+            pytest.fail("a Ctrl-C while the results were written escaped simulate.py")
+        after = signal.getsignal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, old)
+    err = capsys.readouterr().err
+    if presses == 1:
+        assert rc == 0 and "is complete" in err
+        assert json.loads((tmp_path / "o" / "metrics.json").read_text())["frames"] == 12
+        assert not (tmp_path / "o" / ".checkpoint.pkl").exists()
+        assert after is signal.SIG_IGN
+    else:
+        assert rc == 130 and "--resume" in err
+        assert (tmp_path / "o" / ".checkpoint.pkl").exists()
+        assert not (tmp_path / "o" / "metrics.json").exists()

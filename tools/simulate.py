@@ -60,8 +60,10 @@ def main(argv=None) -> int:
                 if ckpt.exists():
                     ckpt.unlink()
         except ForcedInterrupt:
-            print(f"interrupted while writing the results in {args.out}, which are incomplete; the frames done "
-                  f"are kept in {ckpt}; run again with --resume", file=sys.stderr)
+            kept = (f"the frames done are kept in {ckpt}; run again with --resume" if ckpt.exists()
+                    else "run it again")  # a run shorter than one checkpoint interval has none
+            print(f"interrupted while writing the results in {args.out}, which are incomplete; {kept}",
+                  file=sys.stderr)
             return 130
         except KeyboardInterrupt:
             print(f"interrupted after the results were written: {args.out} is complete", file=sys.stderr)

@@ -27,9 +27,10 @@ ENV_THREADS = "PICA_TI_THREADS"
 ENV_CLOTH_LOOPS = "PICA_TI_CLOTH_LOOPS"
 ENV_BLAS_THREADS = "PICA_TI_BLAS_THREADS"
 ENV_FUSED_SOLVE_MAX = "PICA_TI_FUSED_SOLVE_MAX"
-#: the default of $PICA_TI_FUSED_SOLVE_MAX: below this many vertices a whole PCG solve in one
-#: serial launch beat the parallel blocks on this project's 2-core VM (2.9x at 787 vertices,
-#: even at 4,879); on a GPU the solve is never fused
+#: the default of $PICA_TI_FUSED_SOLVE_MAX: a whole PCG solve in one serial launch beat the
+#: parallel blocks 2.9x at 787 vertices on this project's 2-core VM and was level with them
+#: at 4,879, so larger garments keep the blocks (which more cores speed up); on a GPU the
+#: solve is never fused
 FUSED_SOLVE_MAX_VERTICES = 4000
 
 

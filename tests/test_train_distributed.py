@@ -83,10 +83,7 @@ def test_two_ranks_match_one_process_with_the_same_global_batch_and_resume_in_on
 def test_a_batch_smaller_than_the_ranks_and_bad_configs_are_refused(tmp_path):
     """Refused before any collective (so no rank waits for a partner that left)."""
     from pica_ti.nn.distributed import Ranks
-    from pica_ti.nn.train import train
-
-    sys.path.insert(0, str(ROOT / "tools"))
-    import train_gnn
+    from pica_ti.nn.train import TrainConfig, config_from_file, train
 
     with pytest.raises(PicaError, match="smaller than the 2 ranks"):
         train(_config(batch=1), tmp_path / "x", tmp_path / "pool", progress=False, ranks=Ranks(0, 2))
@@ -95,11 +92,9 @@ def test_a_batch_smaller_than_the_ranks_and_bad_configs_are_refused(tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"train_config": {"iterations": 3, "bacth": 2}}))
     with pytest.raises(PicaError, match=r"bad.json: unknown training setting\(s\) bacth"):
-        train_gnn.config_from_file(str(bad))
+        config_from_file(str(bad))
     # a run's own NAME.json is a config: its settings come back as they were saved
     committed = ROOT / "pica_ti" / "nn" / "weights" / "gnn_small_jitter.json"
     raw = json.loads(committed.read_text())["train_config"]
-    from pica_ti.nn.train import TrainConfig
-
-    again = TrainConfig(**train_gnn.config_from_file(str(committed))).to_json()
+    again = TrainConfig(**config_from_file(str(committed))).to_json()
     assert {k: again[k] for k in raw} == raw

@@ -29,7 +29,7 @@ from pica_ti.errors import PicaError  # noqa: E402
 from pica_ti.io import check_out_dir  # noqa: E402
 from pica_ti.nn import features as F  # noqa: E402
 from pica_ti.nn.distributed import SINGLE, init_from_env, shutdown  # noqa: E402
-from pica_ti.nn.train import TrainConfig, config_from_file, train  # noqa: E402, F401 - config_from_file: tests
+from pica_ti.nn.train import TrainConfig, config_from_file, train  # noqa: E402
 
 
 #: what --finetune changes unless the options say otherwise: start from the shipped weights,

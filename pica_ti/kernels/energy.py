@@ -488,8 +488,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
     def matvec_nested(ns, nh, n, spr: ti.template(), Hs: ti.template(), hin: ti.template(), hg: ti.template(),
                       hc: ti.template(), pinned: ti.template(), D: ti.template(), p: ti.template(),
                       y: ti.template()):
-        """``matvec`` for a caller that is already inside a serial loop: the same slots and
-        sums, returning p . y (f64) instead of reducing into a field."""
+        """``matvec`` for a caller that is already inside a serial loop: the same product,
+        returning p . y (f64) instead of reducing into a field."""
         # serial, so each element adds into its vertices directly: no slots, no gather
         for v in range(n):
             y[v] = D[v] @ p[v]
@@ -761,10 +761,11 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             cact[v] = ti.cast(src[v, 18] != 0.0, ti.i32)
             clam[v] = src[v, 19]
 
-    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian, jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction,
-                galerkin_values=galerkin_values, galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start,
-                pcg_block=pcg_block, pcg_fused=pcg_fused, newton_fused=newton_fused,
-                trial_energy=trial_energy, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
+    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
+                jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
+                galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
+                pcg_fused=pcg_fused, newton_fused=newton_fused, trial_energy=trial_energy, pcg2_start=pcg2_start,
+                pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
 
 
@@ -919,6 +920,10 @@ class ClothKernels:
         self.k["energy"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k, self.spr_kind,
                          self.hin, self.hin_rest, self.hin_k, self.mass, self.x, self.xt, self.xtil, self.cp,
                          self.cn, self.cw, self.cact, self.clam)
+        return self._terms()
+
+    def _terms(self) -> np.ndarray:
+        """The eight terms (8,) J the last energy launch left in the accumulators."""
         return np.array([a[None] for a in self.k["acc"]])
 
     def energy(self, x=None) -> float:
@@ -1058,7 +1063,7 @@ class ClothKernels:
         self.k["trial_energy"](self.N, float(alpha), self.x0, self.dx, self.NS, self.H, self.par, self.spr, self.spr_L,
                                self.spr_k, self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass, self.x,
                                self.xt, self.xtil, self.cp, self.cn, self.cw, self.cact, self.clam)
-        return float(np.array([a[None] for a in self.k["acc"]]).sum())  # as energy() sums
+        return float(self._terms().sum())  # summed as energy() sums them
 
     def direct(self) -> int:
         """Solve H dx = -grad by sparse Cholesky (Taichi's Eigen LLT); the pattern is analysed

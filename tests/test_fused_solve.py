@@ -111,7 +111,7 @@ def test_jacobi_direction_is_gradient_jacobi_dir_and_x0_in_one(step_case):
     assert np.abs(A.dx.to_numpy()).max() > 0
 
 
-def test_a_fused_classical_step_lands_where_the_blocked_one_does(step_case, tiny_setup, monkeypatch):
+def test_a_fused_classical_step_lands_where_the_blocked_one_does(tiny_setup, monkeypatch):
     model, frames = tiny_setup
     x0 = model.skinned(frames[0].transforms)
     out = {}

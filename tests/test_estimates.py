@@ -95,6 +95,46 @@ def test_linearised_shape_matches_anny_and_moves_the_skeleton(body):
     assert float((body.bone_heads - ref.bone_heads).norm(dim=1).max()) > 0.01
 
 
+def test_the_garment_follows_the_shape_correction(body):
+    """The clothing template moves with the body's shape correction as the template maker
+    places it on the corrected body (independent: the skirt rebuilt on Anny at that
+    phenotype). A step in age and height moves the rebuilt skirt's waistband by 11.8 mm;
+    the translation predicts it to 2.9 mm (the rebuilt top loop's own jitter, x), and a
+    garment left where it was placed (the avatar before session 15) misses by all of it.
+    A uniform body shift moves the garment by exactly that shift."""
+    from pica_ti.avatar.model import Avatar, garment_shape_translation
+    from pica_ti.body.rig import load_anny
+    from pica_ti.body.shape import phenotype_basis
+    from pica_ti.cloth.garment import make_template
+
+    basis = phenotype_basis({}, "notoes_collapse10pc")
+    bv, bf = body.rest_vertices.numpy(), body.faces.numpy()
+    g0 = make_template("skirt", body, {})
+    dc = garment_shape_translation(g0.rest_vertices, g0.pinned, bv, bf, basis.dv.numpy())
+    d = np.zeros(len(basis.keys))
+    d[basis.keys.index("age")] = 0.04
+    d[basis.keys.index("height")] = -0.03
+    g1 = make_template("skirt", load_anny({k: basis.base[k] + d[i] for i, k in enumerate(basis.keys)},
+                                          "notoes_collapse10pc"), {})
+    moved = g1.rest_vertices[g1.pinned].mean(0) - g0.rest_vertices[g0.pinned].mean(0)
+    assert 1e3 * np.linalg.norm(moved) > 10.0
+    assert 1e3 * np.linalg.norm(d @ dc - moved) < 4.0
+    # the avatar applies it, through its shape parameters (differentiably)
+    J = body.num_bones
+    av = Avatar(body, g0.rest_vertices, g0.faces, g0.skin_weights, np.zeros((1, J, 3)), np.zeros((1, 3)),
+                np.ones(body.faces.shape[0], np.int64), np.ones(len(g0.faces), np.int64))
+    av.set_shape_basis(basis.keys, basis.dv, basis.dh, dc)
+    with torch.no_grad():
+        av.shape_delta.copy_(torch.as_tensor(d, dtype=torch.float32))
+    got = (av.cloth_rest_shape() - av.cloth_rest).detach().numpy()
+    np.testing.assert_allclose(got, np.broadcast_to(d @ dc, got.shape), atol=1e-6)
+    # analytic: a body moved bodily by s moves any garment by s, anchored or not
+    s = np.array([0.01, -0.02, 0.03])
+    dv = np.broadcast_to(s, (1,) + bv.shape)
+    np.testing.assert_allclose(garment_shape_translation(g0.rest_vertices, g0.pinned, bv, bf, dv)[0], s, atol=1e-12)
+    np.testing.assert_allclose(garment_shape_translation(g0.rest_vertices, [], bv, bf, dv)[0], s, atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def noisy(tmp_path_factory):
     """A 2-frame subject with the default estimate errors and 2 off-ring cameras."""

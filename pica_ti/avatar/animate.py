@@ -74,9 +74,10 @@ def avatar_layers(av: Avatar, start: str = "reconstruction", start_frame: int = 
     if not 0 <= start_frame < av.frames:
         raise PicaError(f"start frame {start_frame}: the avatar was fitted on frames 0..{av.frames - 1}")
     d = lambda a: a.detach().double().numpy().copy()  # noqa: E731
-    cloth_start = av.canonical(start_frame)[1] if start == "reconstruction" else av.cloth_rest + av.cloth_offset
+    rest = av.cloth_rest_shape() + av.cloth_offset
+    cloth_start = av.canonical(start_frame)[1] if start == "reconstruction" else rest
     return AvatarLayers(d(av.rest_shape()[0] + av.body_offset), av.body_faces.numpy().copy(), d(av.body_weights),
-                        d(av.cloth_rest + av.cloth_offset), d(cloth_start), av.cloth_faces.numpy().copy(),
+                        d(rest), d(cloth_start), av.cloth_faces.numpy().copy(),
                         d(av.cloth_weights()), np.asarray(av.cloth_pinned, np.int64).copy())
 
 

@@ -112,7 +112,7 @@ def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpip
         "mask": c.lambda_mask * mse(out.alpha[0], mask),
         "opac": c.lambda_opac * opacity_sparsity(av.opacity_logits),
         "lap": c.lambda_lap * (laplacian_loss(geo["body_c"], av.body_faces, rest_b)
-                               + laplacian_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest)),
+                               + laplacian_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest_shape())),
         "normal": c.lambda_normal * (normal_consistency(geo["body"], av.body_faces)
                                      + normal_consistency(geo["cloth"], av.cloth_faces)),
         "collision": c.lambda_collision * collision_penalty(geo["cloth"], geo["body"], av.body_faces,

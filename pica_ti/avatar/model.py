@@ -88,6 +88,9 @@ class Avatar(nn.Module):
         self.shape_keys: list[str] = []
         self.register_buffer("shape_dv", torch.zeros(0, self.body_rest.shape[0], 3))
         self.register_buffer("shape_dh", torch.zeros(0, J, 3))
+        #: (K,3) m per unit: how the clothing template moves with each phenotype step, a
+        #: translation (see :func:`garment_shape_translation`); zero rows leave it in place
+        self.register_buffer("shape_dc", torch.zeros(0, 3))
         self.register_buffer("bone_heads", body.bone_heads.to(f32).clone())
         self.shape_delta = nn.Parameter(torch.zeros(0))
         self.deform_body = DeformMLP(T, cfg.deform_embed, cfg.deform_width)
@@ -149,10 +152,12 @@ class Avatar(nn.Module):
         return self.rotvec0 + dp, self.root0 + dr
 
     # ------------------------------------------------------------------ shape
-    def set_shape_basis(self, keys, dv, dh) -> None:
+    def set_shape_basis(self, keys, dv, dh, dc=None) -> None:
         """Let the fit correct the body shape along phenotype ``keys`` (K,): dv (K,V,3) and
         dh (K,J,3) m per unit are the rest vertices' and bone heads' derivatives
-        (pica_ti.body.shape.PhenotypeBasis). The correction starts at zero."""
+        (pica_ti.body.shape.PhenotypeBasis); dc (K,3) m per unit the clothing template's
+        translation (:func:`garment_shape_translation`; None: the garment stays where it
+        was placed). The correction starts at zero."""
         dv, dh = torch.as_tensor(dv, dtype=torch.float32), torch.as_tensor(dh, dtype=torch.float32)
         K = len(keys)
         if dv.shape != (K,) + tuple(self.body_rest.shape) or dh.shape != (K,) + tuple(self.bone_heads.shape):
@@ -161,6 +166,10 @@ class Avatar(nn.Module):
         self.shape_keys = list(keys)
         self.shape_dv = dv.clone()
         self.shape_dh = dh.clone()
+        dc = torch.zeros(K, 3) if dc is None else torch.as_tensor(dc, dtype=torch.float32)
+        if dc.shape != (K, 3):
+            raise PicaError(f"shape basis: expected dc {(K, 3)}, got {tuple(dc.shape)}")
+        self.shape_dc = dc.clone()
         self.shape_delta = nn.Parameter(torch.zeros(K))
 
     def rest_shape(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -170,6 +179,13 @@ class Avatar(nn.Module):
         d = self.shape_delta
         return (self.body_rest + torch.einsum("k,kvc->vc", d, self.shape_dv),
                 self.bone_heads + torch.einsum("k,kjc->jc", d, self.shape_dh))
+
+    def cloth_rest_shape(self) -> torch.Tensor:
+        """The clothing template (Nc,3) m placed on the shape-corrected body (no per-vertex
+        offsets): moved by the shape correction's translation, its pattern unchanged."""
+        if self.shape_delta.numel() == 0:
+            return self.cloth_rest
+        return self.cloth_rest + (self.shape_delta @ self.shape_dc)[None]
 
     def fitted_phenotype(self) -> dict:
         """The Anny phenotype {key: value} of the corrected shape (the estimate when the fit
@@ -183,7 +199,7 @@ class Avatar(nn.Module):
     def canonical(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Canonical body (V,3) and clothing (Nc,3) vertices at frame t, m (Eq. 7's p + dp)."""
         b = self.rest_shape()[0] + self.body_offset
-        c = self.cloth_rest + self.cloth_offset
+        c = self.cloth_rest_shape() + self.cloth_offset
         return b + self.deform_body(b, t), c + self.deform_cloth(c, t)
 
     def pose(self, t: int) -> torch.Tensor:
@@ -332,8 +348,32 @@ def build_avatar(subject, cfg: AvatarConfig | None = None, garment_mesh=None, tr
 
         basis = phenotype_basis(av.phenotype, topology or bd.get("topology", "notoes_collapse10pc"), where=where)
         av.phenotype = dict(basis.base)
-        av.set_shape_basis(basis.keys, basis.dv, basis.dh)
+        dc = garment_shape_translation(av.cloth_rest.numpy(), av.cloth_pinned, av.body_rest.numpy(),
+                                       av.body_faces.numpy(), basis.dv.numpy())
+        av.set_shape_basis(basis.keys, basis.dv, basis.dh, dc)
     return av
+
+
+def garment_shape_translation(cloth: np.ndarray, anchor: np.ndarray, body: np.ndarray, body_faces: np.ndarray,
+                              dv: np.ndarray) -> np.ndarray:
+    """(K,3) m per unit: how a clothing template placed on a body moves when the body's rest
+    shape changes by dv (K,V,3) m per unit. cloth (Nc,3) and body (V,3) m in the rest pose;
+    anchor: the clothing vertices it hangs from (its pins; all vertices when empty).
+
+    The garment is translated by the mean displacement of the body surface points nearest
+    its anchor vertices, so that a waistband stays on the waist while the pattern (every
+    rest length) is kept: a person's height or build changes where a skirt sits, not the
+    skirt. Without this the fit's frame-tied deformation carried the whole correction (8.4 cm
+    on the demo subject), and nothing that leaves that deformation out (animation, the
+    material fit's pins) saw it."""
+    from pica_ti.mesh.query import TriangleMeshQuery
+
+    idx = np.asarray(anchor, np.int64).reshape(-1)
+    pts = np.asarray(cloth, np.float64)[idx] if len(idx) else np.asarray(cloth, np.float64)
+    res = TriangleMeshQuery(np.asarray(body, np.float64), np.asarray(body_faces)).closest(pts)
+    tri = np.asarray(body_faces)[res["face"]]
+    d = np.einsum("nk,Knkc->Knc", res["bary"], np.asarray(dv, np.float64)[:, tri])  # (K, anchors, 3)
+    return d.mean(1)
 
 
 def template_garment(meta: dict, body: BodyModel, where):
@@ -349,7 +389,7 @@ def template_garment(meta: dict, body: BodyModel, where):
 
 
 #: state entries older avatar.pt files lack (they load with the fresh avatar's)
-LATER_STATE = ("bone_heads", "shape_dv", "shape_dh", "shape_delta", "pose_basis", "pose_coef", "root_coef",
+LATER_STATE = ("bone_heads", "shape_dv", "shape_dh", "shape_dc", "shape_delta", "pose_basis", "pose_coef", "root_coef",
                "pose_mask")
 
 
@@ -368,7 +408,7 @@ def avatar_from_checkpoint(path) -> Avatar:
                 st["rotvec0"].numpy(), st["root0"].numpy(), a["k_body"], a["k_cloth"], AvatarConfig(**a["config"]))
     if st.get("shape_dv") is not None and st["shape_dv"].shape[0] > 0:
         av.set_shape_basis(a.get("shape_keys") or [f"k{i}" for i in range(st["shape_dv"].shape[0])],
-                           st["shape_dv"], st["shape_dh"])
+                           st["shape_dv"], st["shape_dh"], st.get("shape_dc"))
     if st.get("pose_basis") is not None and st["pose_basis"].shape[1] > 0:
         av.set_pose_basis(st["pose_basis"].shape[1])
     # checkpoints saved before the shape and smooth pose corrections: those start at none

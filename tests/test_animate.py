@@ -315,7 +315,7 @@ def test_demo_runs_end_to_end_and_resumes_stage_by_stage(tmp_path, capsys):
     output is there, and a second run finds every stage done."""
     out = tmp_path / "demo"
     argv = ["--out", str(out), "--iters", "5", "--frames", "3", "--size", "32x32", "--views", "3",
-            "--material-iters", "0", "--material-frames", "3", "--quiet"]
+            "--material-iters", "0", "--material-frames", "3", "--material-evals", "2", "--quiet"]
     assert tool("demo")(argv) == 0
     for f in ("subject/subject.json", "subject/test/spin/subject.json", "fit/avatar.pt", "fit/material.json",
               "animation/cam00.mp4", "animation/metrics.json", "evaluation/report.json", "evaluation/strip.png"):

@@ -1,13 +1,13 @@
 #!/usr/bin/env python
 """The whole PICA loop on the embedded default, in one command (about 10 minutes on 2 cores):
 
-    python tools/demo.py --out DIR [--minutes 4] [--frames 24] [--size 128x128] [--views 6]
-                         [--test-motion spin] [--stepper classical]
+    python tools/demo.py --out DIR [--scene default] [--minutes 4] [--frames 24] [--size 128x128]
+                         [--views 6] [--test-motion spin] [--stepper classical]
 
-1. make a synthetic subject of the default scene (a skirt on a walking body) with ground
+1. make a synthetic subject of --scene (default: a skirt on a walking body) with ground
    truth, plus a test motion it never trains on   -> DIR/subject (tools/make_subject.py)
 2. fit the double-layer avatar for --minutes      -> DIR/fit (tools/fit.py)
-3. fit the clothing material (Eq. 18)             -> DIR/fit/material.json (tools/fit_material.py)
+3. fit the clothing material (Eq. 18 by rollouts) -> DIR/fit/material.json (tools/fit_material.py)
 4. animate the avatar in the test motion          -> DIR/animation (tools/animate.py)
 5. score it against the truth, beside LBS and
    nearest-pose baselines                         -> DIR/evaluation (tools/evaluate.py)
@@ -38,6 +38,8 @@ def _tool(name: str):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True, help="folder for every stage's output")
+    ap.add_argument("--scene", default="default", help="the scene the subject is made of: an embedded name "
+                    "(default, dress_spin, ...) or a YAML file (default: default, a skirt on a walking body)")
     ap.add_argument("--minutes", type=float, default=4.0, help="avatar fitting budget (default 4)")
     ap.add_argument("--iters", type=int, help="stop the fit after this many steps instead (tests)")
     ap.add_argument("--frames", type=int, default=24, help="frames of the training and test motions (default 24)")
@@ -45,6 +47,12 @@ def main(argv=None) -> int:
     ap.add_argument("--views", type=int, default=6, help="subject cameras (default 6, 2 held out)")
     ap.add_argument("--test-motion", default="spin", help="the novel motion (default spin)")
     ap.add_argument("--stepper", default="classical", choices=("classical", "neural"))
+    ap.add_argument("--material-objective", default="rollout", choices=("rollout", "one-step"),
+                    help="rollout: whole rollouts over every training frame (default; robust to a noisy "
+                         "reconstruction); one-step: Eq. 18 over the last --material-frames (see "
+                         "tools/fit_material.py)")
+    ap.add_argument("--material-evals", type=int, default=40, help="rollouts at most of the rollout material fit "
+                    "(default 40)")
     ap.add_argument("--material-iters", type=int, default=3, help="Levenberg-Marquardt iterations of the material "
                     "fit (default 3)")
     ap.add_argument("--material-frames", type=int, default=8, help="frames of the material fit, the last of the "
@@ -66,14 +74,15 @@ def main(argv=None) -> int:
     n_hold = max(1, args.views // 3)
     stages = [
         ("make the subject", subject / "subject.json", "make_subject",
-         ["default", "--views", args.views, "--holdout", n_hold, "--size", args.size, "--frames", args.frames,
+         [args.scene, "--views", args.views, "--holdout", n_hold, "--size", args.size, "--frames", args.frames,
           "--test-motion", args.test_motion, "--out", subject] + (["--resume"] if subject.exists() else []) + q),
         ("fit the avatar", fit / "avatar.pt", "fit",
          [subject, "--out", fit, "--minutes", args.minutes] + (["--iters", args.iters] if args.iters else [])
          + (["--resume"] if (fit / "checkpoint.pt").is_file() else []) + q),
         ("fit the material (Eq. 18)", fit / "material.json", "fit_material",
-         [fit, "--iters", args.material_iters, "--frames", min(args.material_frames, args.frames),
-          "--first-frame", max(0, args.frames - args.material_frames)] + q),
+         ([fit, "--objective", "rollout", "--evals", args.material_evals] if args.material_objective == "rollout" else
+          [fit, "--iters", args.material_iters, "--frames", min(args.material_frames, args.frames),
+           "--first-frame", max(0, args.frames - args.material_frames)]) + q),
         ("animate the test motion", anim / "metrics.json", "animate",
          [fit, "--motion", args.test_motion, "--frames", args.frames, "--out", anim,
           "--stepper", args.stepper, "--views", "all"] + q),

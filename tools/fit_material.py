@@ -1,8 +1,9 @@
 #!/usr/bin/env python
 """Fit the clothing's physical parameters to the reconstructed clothing motion (PICA Eq. 18).
 
-    python tools/fit_material.py RUN_DIR [--density RHO] [--iters N] [--frames N] [--first-frame K]
-                                 [--trajectory fit|truth] [--prior-std S] [--out FILE]
+    python tools/fit_material.py RUN_DIR [--objective one-step|rollout] [--density RHO] [--iters N]
+                                 [--evals N] [--frames N] [--first-frame K] [--trajectory fit|truth]
+                                 [--prior-std S] [--out FILE]
 
 RUN_DIR is the --out folder of tools/fit.py. The reconstructed clothing p^r_t is the fitted
 avatar's clothing at every training frame (Eq. 7); one implicit-Euler step of the classical
@@ -18,6 +19,13 @@ default material with std --prior-std (default log 3 = 1.0986: a factor of 3 eit
 ratio the motion does not determine stays near the default instead of wandering off;
 --prior-std inf is the unregularised least-squares fit. The ratios are also clamped to the
 span of the documented material ranges (pica_ti.cloth.material_fit.RATIO_BOX).
+
+--objective rollout scores a material instead by whole rollouts: the clothing simulated from
+the reconstruction of --first-frame through the avatar's fitted poses, against the
+reconstruction of every later frame (Nelder-Mead over the same three ratios, with the same
+prior, at most --evals rollouts; pica_ti.avatar.material_rollout). A noisy reconstruction
+biases the one-step fit towards soft materials, whose springs do not react to the noise; the
+demo uses the rollout objective for that reason (docs/avatar.md).
 
 Writes RUN_DIR/material.json (or --out): the material tools/animate.py and tools/evaluate.py
 use, with the fit's report (curvature per ratio against the prior's, relative and posterior
@@ -38,6 +46,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="the --out folder of tools/fit.py")
     ap.add_argument("--density", type=float, help="areal density held during the fit, kg/m^2 (default 0.2)")
+    ap.add_argument("--objective", default="one-step", choices=("one-step", "rollout"),
+                    help="one-step: Eq. 18's one-step prediction error from each reconstructed state (default); "
+                         "rollout: the distance of whole rollouts from the window's first frame to the "
+                         "reconstruction (pica_ti.avatar.material_rollout; robust to a noisy reconstruction)")
+    ap.add_argument("--evals", type=int, default=None, help="rollouts at most of --objective rollout (default 40)")
     ap.add_argument("--iters", type=int, default=8, help="Levenberg-Marquardt iterations at most (default 8)")
     ap.add_argument("--frames", type=int, help="use only N frames (default all the fit used from --first-frame on)")
     ap.add_argument("--first-frame", type=int, default=0, help="the first training frame used (default 0)")
@@ -75,9 +88,18 @@ def main(argv=None) -> int:
         check_out_dir(out.parent, "--out")
         if out.exists() and out.is_dir():
             raise PicaError(f"--out: {str(out)!r} is a folder, expected a .json file")
-        report = fit_run_material(run, density=args.density, iters=args.iters, frames=args.frames,
-                                  source=args.trajectory, progress=not args.quiet, first=args.first_frame,
-                                  prior_std=None if math.isinf(prior) else prior)
+        if args.objective == "rollout":
+            from pica_ti.avatar.material_rollout import ROLLOUT_EVALS, fit_run_material_rollout
+
+            if args.trajectory != "fit":
+                raise PicaError("--objective rollout fits the reconstruction only (--trajectory fit)")
+            report = fit_run_material_rollout(run, density=args.density, evals=args.evals or ROLLOUT_EVALS,
+                                              frames=args.frames, first=args.first_frame, progress=not args.quiet,
+                                              prior_std=None if math.isinf(prior) else prior)
+        else:
+            report = fit_run_material(run, density=args.density, iters=args.iters, frames=args.frames,
+                                      source=args.trajectory, progress=not args.quiet, first=args.first_frame,
+                                      prior_std=None if math.isinf(prior) else prior)
         atomic_write_json(out, report)
     except KeyboardInterrupt:
         print("interrupted: no material was written", file=sys.stderr)
@@ -88,18 +110,19 @@ def main(argv=None) -> int:
     f, m = report["fit"], report["material"]
     print(f"{args.run}: material from the {args.trajectory} trajectory ({f['steps']} steps), density held at "
           f"{m['density']:g} kg/m^2: stretch {m['stretch']:.4g} N/m, shear {m['shear']:.4g} N/m, "
-          f"bending {m['bending']:.4g} N*m; one-step error {f['objective']['initial_rms_mm']:.3f} -> "
+          f"bending {m['bending']:.4g} N*m; {args.objective} error {f['objective']['initial_rms_mm']:.3f} -> "
           f"{f['objective']['final_rms_mm']:.3f} mm RMS in {f['iterations']} iterations")
     std = f["prior"]["std_log"]["stretch"]
     print(f"  prior: log-ratio std {std:.4g} around the default material" if std is not None
           else "  no prior (--prior-std inf): the unregularised fit")
+    unit = "nats" if args.objective == "rollout" else "m^2"
     for k in ("stretch", "shear", "bending"):
         st = f["status"][k]
         note = {"determined": "", "not determined": "  (NOT determined by this motion)",
                 "held at the prior": "  (NOT determined by this motion: held at the prior)",
                 "partly determined": "  (NOT determined by this motion: pulled towards the prior)"}[st]
         print(f"  {k}/density: relative standard error {f['relative_std_error'][k]:.3g}, data curvature "
-              f"{f['curvature'][k]:.3g} against the prior's {f['prior_curvature'][k]:.3g} m^2, data weight "
+              f"{f['curvature'][k]:.3g} against the prior's {f['prior_curvature'][k]:.3g} {unit}, data weight "
               f"{f['data_weight'][k]:.2f}{note}")
     print(f"  {f['summary']}; the density is held, not fitted -> {out}")
     return 0

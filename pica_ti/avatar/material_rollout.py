@@ -1,0 +1,186 @@
+"""The clothing material of a fitted avatar from whole rollouts, not single steps.
+
+Eq. 18 (:func:`pica_ti.avatar.material.fit_run_material`) scores a material by one-step
+predictions from the reconstructed states p^r_t. A reconstruction's states are noisy (the
+demo's: 15 mm a step from the true material's physics), and a step from a noisy state is
+best predicted by a soft material, whose springs do not react to the noise: on the demo the
+one-step fit gave stretch 13 N/m against the truth's 50. Here the clothing is simulated from
+the reconstruction of the window's first frame through the avatar's own fitted poses, exactly
+as :mod:`pica_ti.avatar.animate` will simulate it, and the material is scored by the mean
+squared distance of the rollout to the reconstruction over the window. The noise then enters
+only as a target, not as a state the springs push against.
+
+The search is Nelder-Mead over the three log stiffness/density ratios (the density is held,
+as in Eq. 18: the motion barely determines it), clamped to
+:data:`pica_ti.cloth.material_fit.RATIO_BOX`. There is no gradient: a rollout of the default
+skirt costs about 1.5 s, and forty of them are cheaper than one Eq. 18 fit of 6 steps.
+
+The data term counts each frame as one observation with the starting material's mean squared
+error as its variance, D = T/2 * MSE / MSE_start (nats). That is a modelling choice, not a
+derived likelihood (a rollout's errors are correlated in space and time); it makes a change of
+the error by 1/T of itself worth half a nat, against the prior's 1/2 ((theta - theta0)/sigma)^2
+(:data:`pica_ti.cloth.material_fit.PRIOR_STD`, a factor 3 per std). The report gives each
+ratio's data curvature (central differences of D at the optimum, steps of log 1.5),
+the prior's, the data weight c / (c + 1/sigma^2) and the posterior's relative standard error;
+a ratio whose data weight is below 1/2 is reported as not determined by the motion.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, replace
+
+import numpy as np
+from tqdm import tqdm
+
+from pica_ti.avatar.animate import avatar_layers, simulate_avatar
+from pica_ti.avatar.material import reconstructed_trajectory
+from pica_ti.body.motion import Motion
+from pica_ti.cloth.material import Material
+from pica_ti.cloth.material_fit import PRIOR_STD, RATIO_BOX, RATIOS
+from pica_ti.errors import PicaError
+
+#: Nelder-Mead evaluations (rollouts) at most, by default
+ROLLOUT_EVALS = 40
+#: the central-difference step of the reported curvature, log units (a factor 1.5)
+CURVATURE_STEP = math.log(1.5)
+#: a ratio is reported as determined when the data carries at least this share of its
+#: posterior curvature
+DETERMINED_WEIGHT = 0.5
+
+
+def training_motion(av, first: int, frames: int, fps: float) -> Motion:
+    """The avatar's fitted (corrected) poses of training frames first..first+frames-1 as a Motion."""
+    rv, tr = (x.detach().double().numpy() for x in av.corrected_poses())
+    return Motion(list(av.body.bone_names), rv[first:first + frames], tr[first:first + frames], fps, "training")
+
+
+def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density: float | None = None,
+                          evals: int = ROLLOUT_EVALS, prior_std: float | None = PRIOR_STD, progress: bool = False,
+                          where: str = "material fit") -> dict:
+    """Nelder-Mead over the three log stiffness/density ratios (module docstring) with the
+    areal ``density`` kg/m^2 held (default ``base``'s), starting from and with a prior centred
+    on ``base`` (std ``prior_std`` per log-ratio; None: no prior). ``simulate(material)``
+    returns the rollout (T,N,3) m that ``target`` (T,N,3) m scores. Returns the report: the
+    fitted material, the ratios, rms before and after (mm), each ratio's data and prior
+    curvature, data weight, relative standard error and status, the ratios at the box."""
+    from scipy.optimize import minimize
+
+    if evals < 1:
+        raise PicaError(f"{where}: --evals: expected at least 1 rollout, got {evals}")
+    sigma = math.inf if prior_std is None else float(prior_std)
+    if not sigma > 0:
+        raise PicaError(f"{where}: --prior-std: expected a positive std of log(stiffness/density), got {prior_std!r}")
+    rho = float(density) if density is not None else float(base.density)
+    theta0 = np.log(np.array([base.stretch, base.shear, base.bending]) / base.density)
+    lo = np.log([RATIO_BOX[k][0] for k in RATIOS])
+    hi = np.log([RATIO_BOX[k][1] for k in RATIOS])
+    target = np.asarray(target, np.float64)
+    n = len(target)
+
+    def material(theta) -> Material:
+        s = rho * np.exp(theta)
+        return replace(base, density=rho, stretch=float(s[0]), shear=float(s[1]), bending=float(s[2]))
+
+    cache: dict = {}
+    bar = tqdm(total=evals + 7, desc="material fit [rollout]", disable=not progress, leave=False)
+
+    def mse(theta) -> float:
+        key = tuple(np.round(np.clip(theta, lo, hi), 12))
+        if key not in cache:
+            x = np.asarray(simulate(material(np.array(key))), np.float64)
+            cache[key] = float(((x - target) ** 2).sum(-1).mean()) if np.isfinite(x).all() else math.inf
+            bar.update(1)
+        return cache[key]
+
+    t0 = time.perf_counter()
+    start = np.clip(theta0, lo, hi)
+    mse0 = mse(start)
+    if not (math.isfinite(mse0) and mse0 > 0):
+        raise PicaError(f"{where}: the rollout from the start material is not finite (MSE {mse0}); nothing to fit from")
+
+    def data(theta) -> float:
+        return 0.5 * n * mse(theta) / mse0
+
+    def objective(theta) -> float:
+        prior = 0.0 if math.isinf(sigma) else 0.5 * float((((np.clip(theta, lo, hi) - theta0) / sigma) ** 2).sum())
+        return data(theta) + prior
+
+    simplex = start + np.vstack([np.zeros(3), np.eye(3) * math.log(2.0)])
+    res = minimize(objective, start, method="Nelder-Mead",
+                   options={"maxfev": evals, "xatol": 0.02, "fatol": 1e-3, "initial_simplex": simplex})
+    theta = np.clip(res.x, lo, hi)
+    h = CURVATURE_STEP
+    curv = np.array([max(0.0, (data(theta + h * e) + data(theta - h * e) - 2.0 * data(theta)) / h ** 2)
+                     for e in np.eye(3)])
+    bar.close()
+    prior_curv = 0.0 if math.isinf(sigma) else 1.0 / sigma ** 2
+    post = curv + prior_curv
+    weight = np.divide(curv, post, out=np.zeros(3), where=post > 0)
+    rel = np.divide(1.0, np.sqrt(post), out=np.full(3, math.inf), where=post > 0)
+    status = {k: ("determined" if w >= DETERMINED_WEIGHT else "held at the prior" if w < 0.1 else
+                  "partly determined") for k, w in zip(RATIOS, weight)}
+    bad = [k for k in RATIOS if status[k] != "determined"]
+    summary = ("all three ratios determined (data weight >= 0.5)" if not bad else
+               "NOT determined by this trajectory (data weight < 0.5): " +
+               ", ".join(f"{k}/density (data weight {weight[RATIOS.index(k)]:.2f}; {status[k]})" for k in bad))
+    mat = material(theta)
+    return {
+        "objective_kind": "rollout",
+        "material": asdict(mat),
+        "ratios": {f"{k}/density": float(math.exp(t)) for k, t in zip(RATIOS, theta)},
+        "objective": {"initial_rms_mm": 1e3 * math.sqrt(mse0), "final_rms_mm": 1e3 * math.sqrt(mse(theta)),
+                      "initial": float(objective(start)), "final": float(objective(theta)),
+                      "unit": "rms: the rollout's root mean squared vertex distance to the target, mm; "
+                              "initial/final: data + prior terms in nats (module docstring)"},
+        "iterations": int(res.nit), "evaluations": len(cache), "steps": n - 1, "frames": n,
+        "converged": bool(res.success), "stop_reason": str(res.message), "seconds": time.perf_counter() - t0,
+        "curvature": dict(zip(RATIOS, curv.tolist())),
+        "curvature_unit": "nats per (log unit)^2",
+        "prior_curvature": dict(zip(RATIOS, [prior_curv] * 3)),
+        "data_weight": dict(zip(RATIOS, weight.tolist())),
+        "relative_std_error": dict(zip(RATIOS, rel.tolist())),
+        "status": status,
+        "at_bound": [k for k, t, a, b in zip(RATIOS, theta, lo, hi) if t <= a + 1e-9 or t >= b - 1e-9],
+        "summary": summary,
+        "prior": {"std_log": {k: (None if math.isinf(sigma) else sigma) for k in RATIOS},
+                  "centre": dict(zip(RATIOS, theta0.tolist()))},
+    }
+
+
+def fit_run_material_rollout(run, density: float | None = None, evals: int = ROLLOUT_EVALS,
+                             frames: int | None = None, first: int = 0, progress: bool = False,
+                             init: Material | None = None, prior_std: float | None = PRIOR_STD) -> dict:
+    """Fit the clothing material of the finished fit ``run`` (a FittedRun) by rollouts over
+    training frames first..first+frames-1 (default all), the areal ``density`` kg/m^2 held
+    (default the default material's), starting from and with a prior centred on ``init``
+    (default the default Material), std ``prior_std`` per log-ratio (None: no prior).
+    Returns the material.json contents, in the layout of
+    :func:`pica_ti.avatar.material.fit_run_material` ('objective': 'rollout')."""
+    av = run.avatar
+    ck = run.root / "avatar.pt"
+    if av.cloth_faces.numel() == 0 or av.cloth_rest.shape[0] == 0:
+        raise PicaError(f"{ck}: the avatar has no clothing layer, so there is no material to fit")
+    if len(av.cloth_pinned) == av.cloth_rest.shape[0]:
+        raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
+    if not 0 <= first <= av.frames - 3:
+        raise PicaError(f"--first-frame: expected 0..{av.frames - 3} (the fit has {av.frames} frames), got {first}")
+    n = frames or av.frames - first
+    if not 3 <= n <= av.frames - first:
+        raise PicaError(f"--frames: the material fit needs 3..{av.frames - first} frames from frame {first}, got {n}")
+    base = init or Material()
+    fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0
+    motion = training_motion(av, first, n, fps)
+    layers = avatar_layers(av, "reconstruction", start_frame=first)
+    target = reconstructed_trajectory(av, n, first)[0]
+
+    def simulate(mat: Material) -> np.ndarray:
+        return simulate_avatar(av, motion, mat, "classical", n, fps, layers=layers)["cloth_x"]
+
+    fit = fit_ratios_by_rollout(simulate, target, base, density, evals, prior_std, progress, where=str(ck))
+    return {"material": fit["material"], "fit": fit, "trajectory": "fit", "objective": "rollout", "frames": n,
+            "first_frame": first, "density_held": fit["material"]["density"], "fps": fps,
+            "prior": {**fit["prior"], "note": "Gaussian prior on log(stiffness/density) per ratio, centred on the "
+                                              "start material; std_log null: no prior"},
+            "note": "the areal density is held, not fitted: scaling density and stiffness together leaves the "
+                    "motion unchanged except through contact"}

@@ -289,6 +289,14 @@ def test_a_material_fit_without_clothing_is_refused(tiny_run, tmp_path, capsys):
     assert not (bare / "material.json").exists()
 
 
+@pytest.mark.parametrize("extra, word", [(["--evals", "0"], "--evals"), (["--trajectory", "truth"], "reconstruction only")])
+def test_a_bad_rollout_material_fit_is_refused(tiny_run, tmp_path, capsys, extra, word):
+    out = tmp_path / "m.json"
+    refused_in_process(tool("fit_material"), [tiny_run, "--objective", "rollout", "--out", out, "--quiet"] + extra,
+                       capsys, word)
+    assert not out.exists()
+
+
 def test_fit_material_tool_on_the_true_trajectory_starts_at_the_truth(tiny_run, tiny_subject, tmp_path):
     """tools/fit_material.py --trajectory truth: the subject's true garment, body and poses line
     up with the fit's cloth model, so one implicit step from the truth at the true (default)

@@ -93,7 +93,8 @@ def main(argv=None) -> int:
 
             if args.trajectory != "fit":
                 raise PicaError("--objective rollout fits the reconstruction only (--trajectory fit)")
-            report = fit_run_material_rollout(run, density=args.density, evals=args.evals or ROLLOUT_EVALS,
+            evals = ROLLOUT_EVALS if args.evals is None else args.evals
+            report = fit_run_material_rollout(run, density=args.density, evals=evals,
                                               frames=args.frames, first=args.first_frame, progress=not args.quiet,
                                               prior_std=None if math.isinf(prior) else prior)
         else:

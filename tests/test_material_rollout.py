@@ -62,6 +62,7 @@ def test_the_prior_holds_a_ratio_the_rollouts_do_not_see():
     init = Material(**{**TRUTH, "stretch": 0.3 * TRUTH["stretch"]})
     r = fit_ratios_by_rollout(sim, target, init, evals=8, prior_std=1e-3)
     assert r["ratios"]["stretch/density"] == pytest.approx(0.3 * TRUTH["stretch"] / TRUTH["density"], rel=0.01)
+    assert all(r["data_weight"][k] < 0.1 and r["status"][k] == "held at the prior" for k in r["status"]), r
     assert "NOT determined" in r["summary"]
 
 

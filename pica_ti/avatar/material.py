@@ -95,6 +95,22 @@ def true_body(run, av):
     return load_anny(truth["phenotype"], truth.get("topology") or "notoes_collapse10pc")
 
 
+def material_window(run, frames: int | None, first: int) -> int:
+    """The number of training frames a material fit of ``run`` uses from ``first`` on
+    (``frames``, default all); PicaError naming the run's avatar.pt or the option when it has
+    no clothing layer or the window does not fit in its 3..frames."""
+    av = run.avatar
+    ck = run.root / "avatar.pt"
+    if av.cloth_faces.numel() == 0 or av.cloth_rest.shape[0] == 0:
+        raise PicaError(f"{ck}: the avatar has no clothing layer, so there is no material to fit")
+    if not 0 <= first <= av.frames - 3:
+        raise PicaError(f"--first-frame: expected 0..{av.frames - 3} (the fit has {av.frames} frames), got {first}")
+    n = frames or av.frames - first
+    if not 3 <= n <= av.frames - first:
+        raise PicaError(f"--frames: the material fit needs 3..{av.frames - first} frames from frame {first}, got {n}")
+    return n
+
+
 def fit_run_material(run, density: float | None = None, iters: int = 8, frames: int | None = None,
                      source: str = "fit", progress: bool = False, init: Material | None = None,
                      first: int = 0, prior_std="default") -> dict:
@@ -113,13 +129,7 @@ def fit_run_material(run, density: float | None = None, iters: int = 8, frames: 
         raise PicaError(f"--trajectory: expected one of {', '.join(TRAJECTORIES)}, got {source!r}")
     av = run.avatar
     ck = run.root / "avatar.pt"
-    if av.cloth_faces.numel() == 0 or av.cloth_rest.shape[0] == 0:
-        raise PicaError(f"{ck}: the avatar has no clothing layer, so there is no material to fit")
-    if not 0 <= first <= av.frames - 3:
-        raise PicaError(f"--first-frame: expected 0..{av.frames - 3} (the fit has {av.frames} frames), got {first}")
-    n = frames or av.frames - first
-    if not 3 <= n <= av.frames - first:
-        raise PicaError(f"--frames: the material fit needs 3..{av.frames - first} frames from frame {first}, got {n}")
+    n = material_window(run, frames, first)
     base = init or Material()
     rho = float(density) if density is not None else base.density
     start = replace(base, density=rho, stretch=base.stretch / base.density * rho, shear=base.shear / base.density * rho,

@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from pica_ti.avatar.animate import avatar_layers, simulate_avatar
-from pica_ti.avatar.material import reconstructed_trajectory
+from pica_ti.avatar.material import material_window, reconstructed_trajectory
 from pica_ti.body.motion import Motion
 from pica_ti.cloth.material import Material
 from pica_ti.cloth.material_fit import PRIOR_STD, RATIO_BOX, RATIOS
@@ -159,15 +159,9 @@ def fit_run_material_rollout(run, density: float | None = None, evals: int = ROL
     :func:`pica_ti.avatar.material.fit_run_material` ('objective': 'rollout')."""
     av = run.avatar
     ck = run.root / "avatar.pt"
-    if av.cloth_faces.numel() == 0 or av.cloth_rest.shape[0] == 0:
-        raise PicaError(f"{ck}: the avatar has no clothing layer, so there is no material to fit")
-    if len(av.cloth_pinned) == av.cloth_rest.shape[0]:
+    n = material_window(run, frames, first)
+    if len(np.unique(av.cloth_pinned)) == av.cloth_rest.shape[0]:
         raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
-    if not 0 <= first <= av.frames - 3:
-        raise PicaError(f"--first-frame: expected 0..{av.frames - 3} (the fit has {av.frames} frames), got {first}")
-    n = frames or av.frames - first
-    if not 3 <= n <= av.frames - first:
-        raise PicaError(f"--frames: the material fit needs 3..{av.frames - first} frames from frame {first}, got {n}")
     base = init or Material()
     fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0
     motion = training_motion(av, first, n, fps)

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from pica_ti.avatar.animate import CLOTHING, avatar_layers, load_motion, simulate_avatar
-from pica_ti.avatar.evaluate import masked_psnr, masked_ssim, surface_error_mm, union_mask
+from pica_ti.avatar.evaluate import masked_psnr, masked_ssim, oracle_geometry, psnr_of, region_errors, \
+    surface_error_mm, union_mask
 from pica_ti.avatar.run_dir import load_run
 from pica_ti.avatar.subject import load_subject
 from pica_ti.cloth.material import Material
@@ -179,6 +180,54 @@ def test_masked_scores_match_independent_computations():
     assert union_mask(np.eye(3), np.fliplr(np.eye(3)) * 0.4).sum() == 3  # alpha 0.4 is not in
 
 
+def test_the_region_split_partitions_the_masked_error():
+    """Hand-made images: clothing pixels off by 0.1, body pixels by 0.02, spill by 0.5; each
+    region's PSNR is the analytic one and the regions add up to the union mask's error."""
+    gt = np.full((20, 24, 3), 0.4)
+    mask = np.zeros((20, 24))
+    mask[4:16, 4:20] = 1.0
+    label = np.zeros((20, 24))
+    label[10:16, 4:20] = 1.0  # the lower half of the person is clothing
+    alpha = mask.copy()
+    alpha[4:16, 20:23] = 0.9  # rendered beyond the true mask: spill
+    img = gt.copy()
+    img[(mask > 0.5) & (label > 0.5)] += 0.1
+    img[(mask > 0.5) & (label < 0.5)] += 0.02
+    img[(alpha > 0.5) & (mask < 0.5)] += 0.5
+    r = region_errors(img, gt, mask, label, alpha)
+    assert {k: c for k, (_, c) in r.items()} == {"cloth": 6 * 16, "body": 6 * 16, "spill": 12 * 3}
+    for k, d in (("cloth", 0.1), ("body", 0.02), ("spill", 0.5)):
+        assert math.isclose(psnr_of(*r[k]), -10 * math.log10(d * d), rel_tol=1e-9), k
+    union = union_mask(mask, alpha)
+    total = sum(e for e, _ in r.values())
+    assert math.isclose(psnr_of(total, int(union.sum())), masked_psnr(img, gt, union), rel_tol=1e-12)
+    assert math.isnan(psnr_of(0.0, 0))
+
+
+def test_the_oracle_carries_each_vertex_on_the_true_surface():
+    """A true sheet that translates and turns about z: vertices bound off its surface at
+    frame 0 ride at their nearest points, so they follow the analytic rigid motion of those
+    points (and lie on the surface, not where they started)."""
+    n = 6
+    u = np.linspace(0.0, 0.1, n)
+    v0 = np.array([(a, b, 0.0) for b in u for a in u])
+    f = [(i * n + j, i * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
+    f += [(i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
+    f = np.array(f)
+
+    def rigid(x, t):
+        c, s = math.cos(0.3 * t), math.sin(0.3 * t)
+        return x @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) + [0.01 * t, 0.0, 0.02 * t]
+
+    gt = np.stack([rigid(v0, t) for t in range(4)])
+    rng = np.random.default_rng(1)
+    start = np.column_stack([rng.uniform(0.01, 0.09, (30, 2)), rng.uniform(-0.01, 0.01, 30)])
+    ox = oracle_geometry(start, gt, f)
+    on_surface = start * [1, 1, 0]
+    for t in range(4):
+        assert np.abs(ox[t] - rigid(on_surface, t)).max() < 1e-12, t
+
+
 def test_clothing_error_matches_hand_made_meshes():
     """Same topology: a rigid shift by (3, 4, 0) mm is a 5 mm error. Other topology: a 4x4 and
     a 9x9 grid of the same square, 2 mm apart, are 2 mm apart both ways."""
@@ -210,6 +259,21 @@ def test_evaluate_tool_reports_every_method_against_the_truth(tiny_run, tiny_sub
     want = 1e3 * np.linalg.norm(L.cloth_start - gt[0], axis=1).mean()  # frame 0 is the rest pose
     assert math.isclose(rep["methods"]["lbs"]["per_frame"][0]["cloth_error_mm"], want, rel_tol=1e-4)
     assert (out / "curves.png").is_file() and (out / "strip.png").is_file()
+    for r in rep["methods"].values():  # the tiny subject has labels: the region split is there
+        assert set(r["regions"]) == {"cloth", "body", "spill"} and "psnr_cloth" in r["mean"]
+
+
+def test_evaluate_tool_runs_the_oracle_when_asked(tiny_run, tmp_path):
+    """--methods lbs,oracle: both are scored; the oracle's clothing (the true garment surface,
+    scored by surface distance) is nearer the truth than LBS's in every frame."""
+    out = tmp_path / "ev"
+    assert tool("evaluate")([str(tiny_run), "--test-motion", "spin", "--out", str(out), "--methods", "lbs,oracle",
+                             "--quiet"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["methods"]) == {"lbs", "oracle"}
+    assert all(math.isfinite(x["psnr_cloth"]) for x in rep["methods"]["oracle"]["per_frame"])
+    for o, b in zip(rep["methods"]["oracle"]["per_frame"], rep["methods"]["lbs"]["per_frame"]):
+        assert o["cloth_error_mm"] < 0.5 * b["cloth_error_mm"], (o, b)
 
 
 # ----------------------------------------------------------------------------- bad input

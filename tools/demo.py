@@ -107,7 +107,8 @@ def main(argv=None) -> int:
     print(f"\ndone in {time.time() - t_all:.0f} s. Novel motion {args.test_motion!r}, {rep['frames']} frames:")
     for m, r in rep["methods"].items():
         x = r["mean"]
-        print(f"  {m:8s} clothing error {x['cloth_error_mm']:7.2f} mm   masked PSNR {x['psnr_masked']:6.2f} dB")
+        cloth_db = f"   clothing-pixel PSNR {x['psnr_cloth']:6.2f} dB" if "psnr_cloth" in x else ""
+        print(f"  {m:8s} clothing error {x['cloth_error_mm']:7.2f} mm   masked PSNR {x['psnr_masked']:6.2f} dB{cloth_db}")
     print(f"video:  {anim}/cam00.mp4 (one per camera)\nreport: {ev}/report.json, {ev}/curves.png, {ev}/strip.png")
     return 0
 

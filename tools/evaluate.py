@@ -7,9 +7,12 @@
 The subject (made with tools/make_subject.py --test-motion NAME) holds test/NAME/ with its
 images and true garment meshes. The clothing is simulated from its reconstruction with the
 material of RUN_DIR/material.json (else the default) and, side by side, moved by LBS alone
-and by the avatar's own deformation at the training frame of the nearest pose. Writes
-DIR/report.json (masked PSNR and SSIM, clothing vertex error in mm, penetration, stretch:
-per frame and mean), DIR/curves.png and DIR/strip.png. DIR appears only when complete.
+and by the avatar's own deformation at the training frame of the nearest pose (and, with
+--methods ...,oracle, by the true garment surface: the bound on what clothing geometry buys).
+Writes DIR/report.json (masked PSNR and SSIM, clothing vertex error in mm, penetration,
+stretch: per frame and mean; with clothing labels also the PSNR over the true clothing pixels
+and the masked error split into clothing, body and spill pixels), DIR/curves.png and
+DIR/strip.png. DIR appears only when complete.
 """
 from __future__ import annotations
 
@@ -28,7 +31,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stepper", default="classical", choices=("classical", "neural"))
     ap.add_argument("--frames", type=int, help="score only the first N frames")
     ap.add_argument("--views", help="test views, comma-separated (default: the subject's held-out views)")
-    ap.add_argument("--methods", default="physics,lbs,nearest", help="which of physics, lbs, nearest to run")
+    ap.add_argument("--methods", default="physics,lbs,nearest",
+                    help="which of physics, lbs, nearest, oracle to run (oracle: the true garment surface carrying "
+                         "the avatar's Gaussians, a bound on what clothing geometry buys in the image scores)")
     ap.add_argument("--start", default="reconstruction", choices=("reconstruction", "rest"),
                     help="what the clothing starts from (see tools/animate.py)")
     ap.add_argument("--material", help="a material.json to use instead of RUN_DIR/material.json")
@@ -75,7 +80,8 @@ def main(argv=None) -> int:
           f"(material: {source}):")
     for m, r in rep["methods"].items():
         x = r["mean"]
-        print(f"  {m:8s} clothing error {x['cloth_error_mm']:7.2f} mm   masked PSNR {x['psnr_masked']:6.2f} dB   "
+        cloth_db = f"(clothing pixels {x['psnr_cloth']:6.2f})   " if "psnr_cloth" in x else ""
+        print(f"  {m:8s} clothing error {x['cloth_error_mm']:7.2f} mm   masked PSNR {x['psnr_masked']:6.2f} dB {cloth_db}  "
               f"SSIM {x['ssim_masked']:.4f}   penetration {100 * x['penetration_fraction']:.2f}%   "
               f"stretch max {r['stretch_max']:.3f}")
     print(f"-> {args.out}/report.json, curves.png, strip.png")

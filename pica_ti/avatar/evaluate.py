@@ -9,12 +9,20 @@ animated through that motion three ways and each is scored per frame:
   without a deformation model does);
 * ``nearest``: the avatar's own frame-conditioned deformation (Eq. 7) and colour embedding of
   the training frame whose body pose is nearest (joint rotations, the root's left out),
-  posed by LBS (what a pose-conditioned avatar does, at best, with the frames it has).
+  posed by LBS (what a pose-conditioned avatar does, at best, with the frames it has);
+* ``oracle`` (only when asked for): the true garment surface carrying the avatar's clothing
+  Gaussians, each clothing vertex bound at frame 0 to its nearest point of the true garment
+  (barycentric) and moved with it; the body by LBS. It bounds what better clothing geometry
+  alone can buy in the image scores: what is left is the avatar's appearance and body. Its
+  clothing error is the surface (chamfer) distance, as its vertices have no counterpart.
 
 Scores: masked PSNR and SSIM (over the union of the true mask and the rendered alpha, both
 > 0.5), the clothing's vertex error (mm, mean distance to the true garment: per vertex when
 the meshes share a topology, else the two-sided mean distance to the other surface), the
-share of clothing vertices inside the body and the largest edge stretch.
+share of clothing vertices inside the body and the largest edge stretch. Where the subject has
+clothing labels, the masked squared error is also split by where the truth puts each pixel
+(:func:`region_errors`): true clothing, true body, and spill (rendered alpha over the true
+background); ``psnr_cloth`` is the PSNR over the true clothing pixels alone.
 """
 from __future__ import annotations
 
@@ -34,7 +42,11 @@ from pica_ti.errors import PicaError
 from pica_ti.mesh.query import TriangleMeshQuery
 from pica_ti.sim.metrics import BodySignedDistance, frame_metrics
 
-METHODS = ("physics", "lbs", "nearest")
+METHODS = ("physics", "lbs", "nearest", "oracle")
+#: the methods evaluate runs unless told otherwise (the oracle is a diagnostic bound)
+DEFAULT_METHODS = ("physics", "lbs", "nearest")
+#: the region split of :func:`region_errors`
+REGIONS = ("cloth", "body", "spill")
 #: alpha / mask level above which a pixel belongs to the person in the masked scores
 MASK_LEVEL = 0.5
 
@@ -52,6 +64,31 @@ def masked_psnr(img: np.ndarray, gt: np.ndarray, region: np.ndarray) -> float:
         return math.nan
     d = (np.asarray(img, np.float64) - np.asarray(gt, np.float64))[region]
     mse = float((d * d).mean())
+    return math.inf if mse == 0 else -10.0 * math.log10(mse)
+
+
+def region_errors(img: np.ndarray, gt: np.ndarray, mask: np.ndarray, label: np.ndarray,
+                  alpha: np.ndarray) -> dict:
+    """Squared error of img against gt (H,W,3) in [0,1] summed over the channels and pixels of
+    each region, and the region's pixel count: 'cloth' (true mask and true clothing label,
+    both (H,W) in [0,1], above MASK_LEVEL), 'body' (true mask, not clothing) and 'spill'
+    (rendered alpha (H,W) above MASK_LEVEL where the true mask is not). The three regions
+    partition :func:`union_mask`. Returns {region: (sum of squared error, pixels)}."""
+    m = np.asarray(mask) > MASK_LEVEL
+    lab = np.asarray(label) > MASK_LEVEL
+    se = ((np.asarray(img, np.float64) - np.asarray(gt, np.float64)) ** 2).sum(-1)
+    out = {}
+    for name, r in (("cloth", m & lab), ("body", m & ~lab), ("spill", (np.asarray(alpha) > MASK_LEVEL) & ~m)):
+        out[name] = (float(se[r].sum()), int(r.sum()))
+    return out
+
+
+def psnr_of(sse: float, pixels: int, channels: int = 3) -> float:
+    """PSNR (dB) of a summed squared error over ``pixels`` pixels of ``channels`` channels
+    (values in [0,1]); nan for no pixels, inf for no error."""
+    if pixels == 0:
+        return math.nan
+    mse = sse / (pixels * channels)
     return math.inf if mse == 0 else -10.0 * math.log10(mse)
 
 
@@ -119,6 +156,14 @@ def nearest_training_frames(av, motion: Motion, n: int) -> np.ndarray:
     return d.argmin(1)
 
 
+def oracle_geometry(start: np.ndarray, gt: np.ndarray, gt_faces: np.ndarray) -> np.ndarray:
+    """(T,N,3) m: the true garment trajectory gt (T,M,3) with faces gt_faces (F,3) sampled at
+    the clothing vertices: each vertex of ``start`` (N,3), the avatar's clothing at frame 0,
+    bound to its nearest point of gt[0] by face and barycentric coordinates."""
+    c = TriangleMeshQuery(gt[0], gt_faces).closest(np.asarray(start, np.float64))
+    return np.einsum("nk,tnkd->tnd", c["bary"], gt[:, gt_faces[c["face"]]])
+
+
 @torch.no_grad()
 def baseline_geometry(av, layers: AvatarLayers, motion: Motion, n: int, method: str):
     """(body_x (n,V,3), cloth_x (n,Nc,3) m, frame_of) of baseline ``method`` ('lbs' or
@@ -140,7 +185,7 @@ def baseline_geometry(av, layers: AvatarLayers, motion: Motion, n: int, method: 
 
 # ----------------------------------------------------------------------------- the evaluation
 def evaluate_motion(av, subject_root, name: str, material, stepper: str = "classical", frames: int | None = None,
-                    views: list[str] | None = None, methods=METHODS, out=None, progress: bool = False,
+                    views: list[str] | None = None, methods=DEFAULT_METHODS, out=None, progress: bool = False,
                     start: str = "reconstruction") -> dict:
     """Animate ``av`` through test motion ``name`` of the subject at ``subject_root`` with
     each of ``methods`` and score it against the truth (module docstring), from the test
@@ -178,20 +223,32 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
         elif method in ("lbs", "nearest"):
             body_x, cloth_x, frame_of = baseline_geometry(av, layers, motion, n, method)
             model = None
+        elif method == "oracle":
+            body_x, lbs_x, frame_of = baseline_geometry(av, layers, motion, n, "lbs")
+            cloth_x, model = oracle_geometry(lbs_x[0], gt, gt_faces), None
         else:
             raise PicaError(f"unknown evaluation method {method!r} (expected one of {', '.join(METHODS)})")
         model = model or ClothModel.from_mesh(CLOTHING, layers.cloth_rest, layers.cloth_faces, layers.pinned)
         rows = []
         poses = np.asarray(motion.rotvec[:n], np.float64)
         sdf = None
+        split = {r: [0.0, 0] for r in REGIONS}
         for t, imgs, alphas, _, _ in render_frames(av, body_x, cloth_x, poses, cams, bg, frame_of,
                                                   progress=progress, desc=f"evaluate [{method}]"):
-            ps, ss = [], []
+            ps, ss, cl = [], [], [0.0, 0]
             for k, i in enumerate(idx):
                 truth = sub.image(i, t)
                 region = union_mask(sub.masks[i, t] / 255.0, alphas[k])
                 ps.append(masked_psnr(imgs[k], truth, region))
                 ss.append(masked_ssim(imgs[k], truth, region))
+                if sub.labels is not None:
+                    for r, (e, c) in region_errors(imgs[k], truth, sub.masks[i, t] / 255.0, sub.labels[i, t] / 255.0,
+                                                   alphas[k]).items():
+                        split[r][0] += e
+                        split[r][1] += c
+                        if r == "cloth":
+                            cl[0] += e
+                            cl[1] += c
                 if t == mid and k == 0:
                     strips[method] = (imgs[k], truth)
             if sdf is None:
@@ -199,16 +256,27 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
             fm = frame_metrics(cloth_x[max(t - 1, 0)], cloth_x[t], 1.0 / fps, model.edges, model.rest_lengths,
                                body_x[t], layers.body_faces, sdf)  # against the animated body
             rows.append({"frame": t, "psnr_masked": float(np.mean(ps)), "ssim_masked": float(np.mean(ss)),
-                         "cloth_error_mm": surface_error_mm(cloth_x[t], layers.cloth_faces, gt[t], gt_faces),
+                         **({"psnr_cloth": psnr_of(*cl)} if sub.labels is not None else {}),
+                         # the oracle's vertices are not in correspondence with the truth's: surface distance
+                         "cloth_error_mm": (chamfer_mm if method == "oracle" else surface_error_mm)(
+                             cloth_x[t], layers.cloth_faces, gt[t], gt_faces),
                          "penetration_fraction": fm["penetration_fraction"], "stretch_max": fm["stretch_max"]})
-        report["methods"][method] = {"mean": {k: float(np.mean([r[k] for r in rows])) for k in
-                                              ("psnr_masked", "ssim_masked", "cloth_error_mm", "penetration_fraction")},
+        keys = ("psnr_masked", "ssim_masked", "cloth_error_mm", "penetration_fraction") \
+            + (("psnr_cloth",) if sub.labels is not None else ())
+        report["methods"][method] = {"mean": {k: float(np.mean([r[k] for r in rows])) for k in keys},
                                      "stretch_max": float(max(r["stretch_max"] for r in rows)),
                                      "per_frame": rows}
+        if sub.labels is not None:
+            # pooled over every frame and view: which pixels the masked error comes from
+            report["methods"][method]["regions"] = {
+                r: {"mse": e / (3 * c) if c else math.nan, "pixels": c, "psnr": psnr_of(e, c)}
+                for r, (e, c) in split.items()}
     if "physics" in report["methods"]:
         p = report["methods"]["physics"]["mean"]
         report["physics_vs"] = {m: {"cloth_error_mm": report["methods"][m]["mean"]["cloth_error_mm"] - p["cloth_error_mm"],
-                                    "psnr_masked_db": p["psnr_masked"] - report["methods"][m]["mean"]["psnr_masked"]}
+                                    "psnr_masked_db": p["psnr_masked"] - report["methods"][m]["mean"]["psnr_masked"],
+                                    **({"psnr_cloth_db": p["psnr_cloth"] - report["methods"][m]["mean"]["psnr_cloth"]}
+                                       if "psnr_cloth" in p else {})}
                                 for m in report["methods"] if m != "physics"}
     if out is not None:
         write_figures(report, strips, Path(out))

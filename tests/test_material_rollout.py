@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pica_ti.avatar.material_rollout import fit_ratios_by_rollout
+from pica_ti.avatar.material_rollout import effective_frames, fit_ratios_by_rollout
 from pica_ti.cloth.material import Material
 from pica_ti.cloth.material_fit import fit_stepper
 from pica_ti.cloth.model import ClothState
@@ -53,6 +53,43 @@ def test_the_rollout_fit_recovers_stretch_and_bending():
     assert o["final_rms_mm"] < 2.5  # about the noise: 1 mm per coordinate is 1.73 mm per vertex
     assert r["material"]["density"] == TRUTH["density"] and r["prior"]["std_log"]["stretch"] is None
     assert r["evaluations"] <= 40 + 7  # the budget plus the curvature's six and the start
+    assert r["effective_frames"] > 0.5 * T  # at the optimum the residual is the target's i.i.d. noise
+
+
+def test_effective_frames_of_known_residuals():
+    """Independent noise counts every frame (within sampling error), one error carried
+    through every frame counts once, and an AR(1) residual of correlation a counts about
+    T (1 - a) / (1 + a), the large-T value of T / (1 + 2 sum a^k)."""
+    rng = np.random.default_rng(3)
+    T_, N = 200, 400
+    iid = rng.normal(size=(T_, N, 3))
+    assert 0.8 * T_ < effective_frames(iid) <= T_
+    assert effective_frames(np.repeat(rng.normal(size=(1, N, 3)), T_, 0)) == 1.0
+    a = 0.8
+    ar = np.empty((T_, N, 3))
+    ar[0] = rng.normal(size=(N, 3)) / math.sqrt(1 - a * a)
+    for t in range(1, T_):
+        ar[t] = a * ar[t - 1] + rng.normal(size=(N, 3))
+    assert effective_frames(ar) == pytest.approx(T_ * (1 - a) / (1 + a), rel=0.2)
+
+
+def test_a_correlated_residual_is_not_reported_as_determined():
+    """The same error in every frame (a model that cannot follow the target): the rollouts
+    still tell the ratios apart, but the report counts one frame, not eight, so a ratio that
+    counting the frames as independent would call determined (data weight 0.83) is not."""
+    base = np.random.default_rng(4).normal(size=(T, 10, 3))
+    offset = np.ones((1, 10, 3))  # carried through every frame
+
+    def sim(mat: Material) -> np.ndarray:  # the MSE grows with the log stiffness ratio's distance
+        return base + offset * (1.0 + 0.1 * abs(math.log(mat.stretch / 50.0)))
+
+    r = fit_ratios_by_rollout(sim, base, Material(stretch=50.0), evals=8)
+    assert r["effective_frames"] == 1.0
+    c, p = r["curvature"]["stretch"], r["prior_curvature"]["stretch"]
+    assert r["data_weight"]["stretch"] == pytest.approx(c / (c + p))
+    assert r["status"]["stretch"] != "determined", r["data_weight"]
+    c_iid = c * T / r["effective_frames"]  # the ablation: every frame counted
+    assert c_iid / (c_iid + p) > 0.5
 
 
 def test_the_prior_holds_a_ratio_the_rollouts_do_not_see():

@@ -117,6 +117,9 @@ def main(argv=None) -> int:
     print(f"  prior: log-ratio std {std:.4g} around the default material" if std is not None
           else "  no prior (--prior-std inf): the unregularised fit")
     unit = "nats" if args.objective == "rollout" else "m^2"
+    if "effective_frames" in f:
+        print(f"  the rollout's errors are correlated in time: its {f['frames']} frames count as "
+              f"{f['effective_frames']:.1f} independent ones in the curvatures below")
     for k in ("stretch", "shear", "bending"):
         st = f["status"][k]
         note = {"determined": "", "not determined": "  (NOT determined by this motion)",

@@ -15,14 +15,23 @@ as in Eq. 18: the motion barely determines it), clamped to
 :data:`pica_ti.cloth.material_fit.RATIO_BOX`. There is no gradient: a rollout of the default
 skirt costs about 1.5 s, and forty of them are cheaper than one Eq. 18 fit of 6 steps.
 
-The data term counts each frame as one observation with the starting material's mean squared
-error as its variance, D = T/2 * MSE / MSE_start (nats). That is a modelling choice, not a
-derived likelihood (a rollout's errors are correlated in space and time); it makes a change of
-the error by 1/T of itself worth half a nat, against the prior's 1/2 ((theta - theta0)/sigma)^2
-(:data:`pica_ti.cloth.material_fit.PRIOR_STD`, a factor 3 per std). The report gives each
-ratio's data curvature (central differences of D at the optimum, steps of log 1.5),
-the prior's, the data weight c / (c + 1/sigma^2) and the posterior's relative standard error;
-a ratio whose data weight is below 1/2 is reported as not determined by the motion.
+The search's data term counts each frame as one observation with the starting material's mean
+squared error as its variance, D = T/2 * MSE / MSE_start (nats). That is a modelling choice, not
+a derived likelihood; it makes a change of the error by 1/T of itself worth half a nat, against
+the prior's 1/2 ((theta - theta0)/sigma)^2 (:data:`pica_ti.cloth.material_fit.PRIOR_STD`, a
+factor 3 per std).
+
+A rollout's errors are correlated in time, and what the report says of the fit is corrected for
+it: the frames count as :func:`effective_frames` of the residual at the optimum (T for errors
+independent from frame to frame, 1 for one error carried through the rollout), and each ratio's
+data curvature (central differences of D at the optimum, steps of log 1.5) is scaled by
+n_eff / T. The report gives that curvature, the prior's, the data weight c / (c + 1/sigma^2)
+and the posterior's relative standard error; a ratio whose data weight is below 1/2 is reported
+as not determined by the motion. Why: on the demo's reconstructions the residual's correlation
+from one frame to the next is 0.99 and n_eff is about 1.5 of 24 frames; counted as 24, every
+ratio read as determined (data weight 0.8) while the three-subject study
+(tools/material_study.py) found them 2-13x off. The search itself keeps the weight T (the point
+estimate is unchanged; a fit that trusted n_eff would stay nearer the prior's centre).
 """
 from __future__ import annotations
 
@@ -47,6 +56,26 @@ CURVATURE_STEP = math.log(1.5)
 #: a ratio is reported as determined when the data carries at least this share of its
 #: posterior curvature
 DETERMINED_WEIGHT = 0.5
+
+
+def effective_frames(residual: np.ndarray) -> float:
+    """The number of independent frames that a rollout's residual (T,N,3) m, rollout minus
+    target, is worth: T / (1 + 2 sum_k rho_k), rho_k the lag-k correlation of the frames'
+    residual vectors (mean over frame pairs of the dot product over vertices, over the mean
+    squared residual), summed while positive (Geyer's initial positive sequence). T for errors
+    independent from frame to frame, 1 for the same error in every frame; clipped to [1, T]."""
+    r = np.asarray(residual, np.float64).reshape(len(residual), -1)
+    n = len(r)
+    c0 = float((r * r).sum(1).mean())
+    if n < 2 or c0 == 0.0:
+        return float(max(n, 1))
+    rho = 0.0
+    for k in range(1, n):
+        rk = float((r[:-k] * r[k:]).sum(1).mean()) / c0
+        if rk <= 0.0:
+            break
+        rho += rk
+    return float(min(n, max(1.0, n / (1.0 + 2.0 * rho))))
 
 
 def training_motion(av, first: int, frames: int, fps: float) -> Motion:
@@ -83,6 +112,7 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
         return replace(base, density=rho, stretch=float(s[0]), shear=float(s[1]), bending=float(s[2]))
 
     cache: dict = {}
+    best: dict = {"mse": math.inf, "key": None, "x": None}  # the best rollout so far, for its residual
     bar = tqdm(total=evals + 7, desc="material fit [rollout]", disable=not progress, leave=False)
 
     def mse(theta) -> float:
@@ -90,6 +120,8 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
         if key not in cache:
             x = np.asarray(simulate(material(np.array(key))), np.float64)
             cache[key] = float(((x - target) ** 2).sum(-1).mean()) if np.isfinite(x).all() else math.inf
+            if cache[key] < best["mse"]:
+                best.update(mse=cache[key], key=key, x=x)
             bar.update(1)
         return cache[key]
 
@@ -110,9 +142,13 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
     res = minimize(objective, start, method="Nelder-Mead",
                    options={"maxfev": evals, "xatol": 0.02, "fatol": 1e-3, "initial_simplex": simplex})
     theta = np.clip(res.x, lo, hi)
+    mse(theta)
+    key = tuple(np.round(theta, 12))
+    x_opt = best["x"] if best["key"] == key else np.asarray(simulate(material(theta)), np.float64)
+    n_eff = effective_frames(x_opt - target)
     h = CURVATURE_STEP
     curv = np.array([max(0.0, (data(theta + h * e) + data(theta - h * e) - 2.0 * data(theta)) / h ** 2)
-                     for e in np.eye(3)])
+                     for e in np.eye(3)]) * (n_eff / n)
     bar.close()
     prior_curv = 0.0 if math.isinf(sigma) else 1.0 / sigma ** 2
     post = curv + prior_curv
@@ -136,7 +172,8 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
         "iterations": int(res.nit), "evaluations": len(cache), "steps": n - 1, "frames": n,
         "converged": bool(res.success), "stop_reason": str(res.message), "seconds": time.perf_counter() - t0,
         "curvature": dict(zip(RATIOS, curv.tolist())),
-        "curvature_unit": "nats per (log unit)^2",
+        "curvature_unit": "nats per (log unit)^2, the frames counted as effective_frames",
+        "effective_frames": n_eff,
         "prior_curvature": dict(zip(RATIOS, [prior_curv] * 3)),
         "data_weight": dict(zip(RATIOS, weight.tolist())),
         "relative_std_error": dict(zip(RATIOS, rel.tolist())),

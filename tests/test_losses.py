@@ -9,7 +9,7 @@ import torch
 
 from pica_ti.avatar.penalty import collision_penalty
 
-from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity,
+from pica_ti.avatar.losses import (distance_loss, edge_length_loss, label_bce, laplacian_loss, mse, normal_consistency, opacity_sparsity,
                             psnr, ssim, ssim_map, uniform_laplacian)
 
 
@@ -87,6 +87,21 @@ def test_laplacian_against_a_template_sees_only_the_change():
     nb = brute_neighbours(f, len(v))
     expected = (float(d @ d) + sum(float(d @ d) / len(nb[j]) ** 2 for j in nb[k])) / len(v)
     assert float(laplacian_loss(w, f, reference=v)) == pytest.approx(expected, rel=1e-12)
+
+
+def test_edge_length_loss_sees_shrinking_not_rigid_motion():
+    """A rotated and shifted copy costs nothing; a uniform scaling by s costs (s - 1)^2; a
+    lifted corner costs its edges' share, against a brute-force count of the grid's edges."""
+    v, f = grid(5, jitter=0.2)
+    c, s_ = math.cos(0.7), math.sin(0.7)
+    R = T([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    assert float(edge_length_loss(v @ R.T + T([1.0, -2.0, 0.5]), f, v)) < 1e-28
+    assert float(edge_length_loss(0.9 * v, f, v)) == pytest.approx(0.01, rel=1e-12)
+    edges = {tuple(sorted((a, b))) for tri in f.tolist() for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0]))}
+    w = v.clone()
+    w[0, 2] += 0.05  # the corner vertex 0 lifts: only its edges change
+    want = sum((float((w[a] - w[b]).norm() / (v[a] - v[b]).norm()) - 1) ** 2 for a, b in edges) / len(edges)
+    assert float(edge_length_loss(w, f, v)) == pytest.approx(want, rel=1e-12)
 
 
 @pytest.mark.parametrize("phi", [0.0, 0.3, 1.2, 2.5])

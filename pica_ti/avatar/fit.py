@@ -22,8 +22,8 @@ from pica_ti.errors import PicaError
 from pica_ti.interrupt import ForcedInterrupt, StepBoundaries
 from pica_ti.io import atomic_write_json, write_xdmf_sequence
 from pica_ti.avatar.penalty import collision_penalty
-from pica_ti.avatar.losses import (distance_loss, label_bce, laplacian_loss, load_perceptual, mse, normal_consistency,
-                                   opacity_sparsity, perceptual, psnr, ssim)
+from pica_ti.avatar.losses import (distance_loss, edge_length_loss, label_bce, laplacian_loss, load_perceptual, mse,
+                                   normal_consistency, opacity_sparsity, perceptual, psnr, ssim)
 from pica_ti.avatar.subject import Subject
 from pica_ti.io import atomic_path, write_png
 
@@ -44,6 +44,7 @@ class FitConfig:
     lambda_normal: float = 1e-3
     lambda_collision: float = 1e4
     lambda_dist: float = 10.0
+    lambda_edge: float = 0.0        # the clothing's edge lengths against its rest shape (losses.edge_length_loss)
     lambda_pose: float = 1e-2       # prior pulling the pose corrections towards the estimate
     lambda_pose_smooth: float = 10.0  # temporal smoothness of the corrections (a tracker's error is smooth)
     lambda_shape: float = 1e-4      # prior on the phenotype correction, per (delta / shape_prior_std)^2
@@ -96,7 +97,7 @@ def _groups(av: Avatar, c: FitConfig) -> list[dict]:
 
 def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpips_net=None) -> dict:
     """All loss terms (weighted, scalar tensors) for frame t seen from view index v, plus
-    'total'. Keys: mse, ssim, mask, opac, lap, normal, collision, dist, pose, pose_smooth;
+    'total'. Keys: mse, ssim, mask, opac, lap, normal, collision, dist, edge, pose, pose_smooth;
     seg when the subject has clothing labels; shape when the avatar corrects its shape; lpips
     when ``lpips_net`` (a :func:`pica_ti.avatar.losses.load_perceptual` module) is given."""
     geo = av.geometry(t)
@@ -118,6 +119,8 @@ def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpip
         "collision": c.lambda_collision * collision_penalty(geo["cloth"], geo["body"], av.body_faces,
                                                             eps=c.collision_eps, kappa=1.0, radius=0.05),
         "dist": c.lambda_dist * distance_loss(geo["body_c"], rest_b),
+        # against the template's pattern (no learned offsets), so the rest shape cannot shrink to meet it
+        "edge": c.lambda_edge * edge_length_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest_shape().detach()),
         "pose": c.lambda_pose * (((av.pose(t) - av.rotvec0[t]) ** 2).mean() + ((av.root(t) - av.root0[t]) ** 2).mean()),
         "pose_smooth": c.lambda_pose_smooth * pose_smoothness(*av.pose_correction()),
     }

@@ -167,6 +167,26 @@ def normal_consistency(vertices: torch.Tensor, faces) -> torch.Tensor:
     return (1 - (n[pairs[:, 0]] * n[pairs[:, 1]]).sum(1)).mean()
 
 
+@functools.lru_cache(maxsize=8)
+def _edges(faces_key: bytes) -> torch.Tensor:
+    f = np.frombuffer(faces_key, np.int64).reshape(-1, 3)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    return torch.from_numpy(np.unique(np.sort(e, 1), axis=0))
+
+
+def edge_length_loss(vertices: torch.Tensor, faces, reference: torch.Tensor) -> torch.Tensor:
+    """Mean over the mesh's edges of (|e| / |e_ref| - 1)^2: the edges' relative stretch or
+    compression of ``vertices`` (V,3) against ``reference`` (V,3), a rest shape; zero under
+    any rigid motion of the reference. A Laplacian against the reference sees a uniform
+    shrinking only through the curvature and the border (m^2, small on a smooth garment).
+    Dimensionless."""
+    e = _edges(_faces_np(faces).tobytes())
+    ref = reference.to(vertices.dtype)
+    lr = (ref[e[:, 0]] - ref[e[:, 1]]).norm(dim=1).clamp_min(1e-12)
+    lv = (vertices[e[:, 0]] - vertices[e[:, 1]]).norm(dim=1)
+    return ((lv / lr - 1.0) ** 2).mean()
+
+
 def distance_loss(vertices: torch.Tensor, init: torch.Tensor) -> torch.Tensor:
     """Mean squared distance (m^2) of vertices (V,3) from their initialisation (V,3)
     (L_distance of Eq. 14: keeps the body near the body model's fit)."""

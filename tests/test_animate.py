@@ -205,9 +205,10 @@ def test_the_region_split_partitions_the_masked_error():
 
 
 def test_the_oracle_carries_each_vertex_on_the_true_surface():
-    """A true sheet that translates and turns about z: vertices bound off its surface at
-    frame 0 ride at their nearest points, so they follow the analytic rigid motion of those
-    points (and lie on the surface, not where they started)."""
+    """A true sheet that stretches along x, turns about z and translates (an affine motion,
+    which keeps barycentric coordinates): vertices bound off its surface at frame 0 ride at
+    their nearest points, so they follow the analytic motion of those points (on the surface,
+    not where they started), and the binding distance is each one's height off the sheet."""
     n = 6
     u = np.linspace(0.0, 0.1, n)
     v0 = np.array([(a, b, 0.0) for b in u for a in u])
@@ -215,17 +216,19 @@ def test_the_oracle_carries_each_vertex_on_the_true_surface():
     f += [(i * n + j + 1, (i + 1) * n + j + 1, (i + 1) * n + j) for i in range(n - 1) for j in range(n - 1)]
     f = np.array(f)
 
-    def rigid(x, t):
+    def affine(x, t):
         c, s = math.cos(0.3 * t), math.sin(0.3 * t)
-        return x @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) + [0.01 * t, 0.0, 0.02 * t]
+        stretch = np.diag([1.0 + 0.25 * t, 1.0, 1.0])
+        return x @ stretch @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]]) + [0.01 * t, 0.0, 0.02 * t]
 
-    gt = np.stack([rigid(v0, t) for t in range(4)])
+    gt = np.stack([affine(v0, t) for t in range(4)])
     rng = np.random.default_rng(1)
     start = np.column_stack([rng.uniform(0.01, 0.09, (30, 2)), rng.uniform(-0.01, 0.01, 30)])
-    ox = oracle_geometry(start, gt, f)
+    ox, bind = oracle_geometry(start, gt, f)
     on_surface = start * [1, 1, 0]
     for t in range(4):
-        assert np.abs(ox[t] - rigid(on_surface, t)).max() < 1e-12, t
+        assert np.abs(ox[t] - affine(on_surface, t)).max() < 1e-12, t
+    assert np.allclose(bind, np.abs(start[:, 2]), atol=1e-12)
 
 
 def test_clothing_error_matches_hand_made_meshes():
@@ -259,8 +262,15 @@ def test_evaluate_tool_reports_every_method_against_the_truth(tiny_run, tiny_sub
     want = 1e3 * np.linalg.norm(L.cloth_start - gt[0], axis=1).mean()  # frame 0 is the rest pose
     assert math.isclose(rep["methods"]["lbs"]["per_frame"][0]["cloth_error_mm"], want, rel_tol=1e-4)
     assert (out / "curves.png").is_file() and (out / "strip.png").is_file()
+    sub = load_subject(tiny_subject / "test" / "spin")
+    i = sub.views.index("cam01")
+    true_mask = sub.masks[i] > 127  # the frames' true person and clothing pixels, independently of any render
+    true_cloth = true_mask & (sub.labels[i] > 127)
     for r in rep["methods"].values():  # the tiny subject has labels: the region split is there
-        assert set(r["regions"]) == {"cloth", "body", "spill"} and "psnr_cloth" in r["mean"]
+        g = r["regions"]
+        assert set(g) == {"cloth", "body", "spill"} and math.isfinite(r["mean"]["psnr_cloth"])
+        assert g["cloth"]["pixels"] == int(true_cloth.sum())
+        assert g["cloth"]["pixels"] + g["body"]["pixels"] == int(true_mask.sum())
 
 
 def test_evaluate_tool_runs_the_oracle_when_asked(tiny_run, tmp_path):
@@ -270,7 +280,7 @@ def test_evaluate_tool_runs_the_oracle_when_asked(tiny_run, tmp_path):
     assert tool("evaluate")([str(tiny_run), "--test-motion", "spin", "--out", str(out), "--methods", "lbs,oracle",
                              "--quiet"]) == 0
     rep = json.loads((out / "report.json").read_text())
-    assert set(rep["methods"]) == {"lbs", "oracle"}
+    assert set(rep["methods"]) == {"lbs", "oracle"} and rep["methods"]["oracle"]["binding_mm"]["max"] > 0
     assert all(math.isfinite(x["psnr_cloth"]) for x in rep["methods"]["oracle"]["per_frame"])
     for o, b in zip(rep["methods"]["oracle"]["per_frame"], rep["methods"]["lbs"]["per_frame"]):
         assert o["cloth_error_mm"] < 0.5 * b["cloth_error_mm"], (o, b)

@@ -35,10 +35,16 @@ def test_the_study_scores_a_subject_and_resumes(tmp_path, capsys):
     h = row["held_out"]
     assert row["fitted_beats_default"] == (h["physics_fitted_material"]["cloth_error_mm"]
                                            < h["physics_default_material"]["cloth_error_mm"])
+    assert row["effective_frames"] >= 1.0 and set(row["data_weight"]) == {"stretch", "shear", "bending"}
     capsys.readouterr()
     assert tool("material_study")(argv) == 0
     out = capsys.readouterr().out
     assert out.count("done already") == 5 and "physics with the" not in out
+    # the same folder asked for another test motion: refused, naming the evaluation to remove
+    capsys.readouterr()
+    assert tool("material_study")(argv[:-1] + ["--test-motion", "run", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "scored test motion 'spin', not 'run'" in err, err
 
 
 def test_an_unknown_variant_is_refused(tmp_path, capsys):

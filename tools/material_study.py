@@ -16,8 +16,8 @@ Each subject lives in DIR/VARIANT (a demo folder), so an interrupted study conti
 stopped when run again with the same --work. The JSON (--out, default DIR/study.json) holds, per
 subject: the true and fitted stiffness-to-density ratios and their errors against the 25% bound,
 each ratio's status from the fit, and the held-out clothing error (mm) and masked PSNR (dB) of
-physics with the fitted, default and true material beside LBS and nearest-pose. About 10 minutes
-a subject on 2 cores.
+physics with the fitted, default and true material beside LBS and nearest-pose. About 7 minutes
+a subject on 2 cores with the default budget.
 """
 from __future__ import annotations
 
@@ -64,6 +64,10 @@ def study_row(name: str, root: Path, motion: str) -> dict:
     fm = fitted["material"]
     err = {k: (fm[k] / fm["density"]) / (truth[k] / truth["density"]) - 1 for k in RATIOS}
     status = fitted["fit"].get("status", {})
+    for sfx in ("_default_material", "_true_material"):
+        got = json.loads((root / f"evaluation{sfx}" / "report.json").read_text())["motion"]
+        if got != motion:
+            raise ValueError(f"evaluation{sfx} scored test motion {got!r}, not {motion!r} (remove it to rescore)")
     ev = {m: json.loads((root / f"evaluation{sfx}" / "report.json").read_text())
           for m, sfx in (("fitted", ""), ("default", "_default_material"), ("true", "_true_material"))}
     held = {f"physics_{m}_material": {k: r["methods"]["physics"]["mean"][k] for k in ("cloth_error_mm", "psnr_masked")}
@@ -77,6 +81,7 @@ def study_row(name: str, root: Path, motion: str) -> dict:
             "held_out": held, "test_motion": motion,
             "fitted_beats_default": held["physics_fitted_material"]["cloth_error_mm"]
             < held["physics_default_material"]["cloth_error_mm"],
+            "effective_frames": fitted["fit"].get("effective_frames"), "data_weight": fitted["fit"].get("data_weight"),
             "fit_iterations": fit_metrics.get("iterations"), "material_evaluations": fitted["fit"].get("evaluations")}
 
 
@@ -112,6 +117,9 @@ def main(argv=None) -> int:
         return 2
     work.mkdir(parents=True, exist_ok=True)
     out = Path(args.out) if args.out else work / "study.json"
+    if out.is_dir() or (out.parent.exists() and not out.parent.is_dir()):
+        print(f"error: --out {out}: expected a JSON file path in a folder", file=sys.stderr)
+        return 2
     q = ["--quiet"] if args.quiet else []
     rows = []
     for name in names:
@@ -133,7 +141,7 @@ def main(argv=None) -> int:
             return 2
         for sfx, m in (("_default_material", dataclasses.asdict(Material())), ("_true_material", true_m)):
             ev = root / f"evaluation{sfx}"
-            if (ev / "report.json").is_file():
+            if (ev / "report.json").is_file():  # done before (study_row checks it scored this motion)
                 continue
             mfile = root / f"material{sfx}.json"
             atomic_write_json(mfile, {"material": m})
@@ -145,10 +153,10 @@ def main(argv=None) -> int:
                 return rc
         try:
             rows.append(study_row(name, root, args.test_motion))
-        except (OSError, KeyError, json.JSONDecodeError) as e:
+        except (OSError, KeyError, ValueError) as e:
             print(f"error: {root}: an unfinished or foreign subject folder ({type(e).__name__}: {e})", file=sys.stderr)
             return 2
-    result = {"bound": BOUND, "density_held": 0.2, "prior_mean": "the default Material",
+    result = {"bound": BOUND, "density_held": Material().density, "prior_mean": "the default Material",
               "minutes": args.minutes, "iters": args.iters, "frames": args.frames, "size": args.size,
               "views": args.views, "test_motion": args.test_motion, "rows": rows}
     atomic_write_json(out, result)

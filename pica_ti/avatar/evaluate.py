@@ -156,12 +156,14 @@ def nearest_training_frames(av, motion: Motion, n: int) -> np.ndarray:
     return d.argmin(1)
 
 
-def oracle_geometry(start: np.ndarray, gt: np.ndarray, gt_faces: np.ndarray) -> np.ndarray:
-    """(T,N,3) m: the true garment trajectory gt (T,M,3) with faces gt_faces (F,3) sampled at
-    the clothing vertices: each vertex of ``start`` (N,3), the avatar's clothing at frame 0,
-    bound to its nearest point of gt[0] by face and barycentric coordinates."""
+def oracle_geometry(start: np.ndarray, gt: np.ndarray, gt_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The true garment trajectory gt (T,M,3) m with faces gt_faces (F,3) sampled at the
+    clothing vertices: each vertex of ``start`` (N,3), the avatar's clothing at frame 0, bound
+    to its nearest point of gt[0] by face and barycentric coordinates. Returns the samples
+    (T,N,3) m and each vertex's binding distance (N,) m (large where the avatar's clothing lies
+    off the true garment, and several vertices may then bind to one border)."""
     c = TriangleMeshQuery(gt[0], gt_faces).closest(np.asarray(start, np.float64))
-    return np.einsum("nk,tnkd->tnd", c["bary"], gt[:, gt_faces[c["face"]]])
+    return np.einsum("nk,tnkd->tnd", c["bary"], gt[:, gt_faces[c["face"]]]), c["distance"]
 
 
 @torch.no_grad()
@@ -225,7 +227,7 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
             model = None
         elif method == "oracle":
             body_x, lbs_x, frame_of = baseline_geometry(av, layers, motion, n, "lbs")
-            cloth_x, model = oracle_geometry(lbs_x[0], gt, gt_faces), None
+            (cloth_x, bind), model = oracle_geometry(lbs_x[0], gt, gt_faces), None
         else:
             raise PicaError(f"unknown evaluation method {method!r} (expected one of {', '.join(METHODS)})")
         model = model or ClothModel.from_mesh(CLOTHING, layers.cloth_rest, layers.cloth_faces, layers.pinned)
@@ -263,9 +265,13 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
                          "penetration_fraction": fm["penetration_fraction"], "stretch_max": fm["stretch_max"]})
         keys = ("psnr_masked", "ssim_masked", "cloth_error_mm", "penetration_fraction") \
             + (("psnr_cloth",) if sub.labels is not None else ())
-        report["methods"][method] = {"mean": {k: float(np.mean([r[k] for r in rows])) for k in keys},
+        # nanmean: a frame whose views show no true clothing has no clothing-pixel PSNR
+        report["methods"][method] = {"mean": {k: float((np.nanmean if k == "psnr_cloth" else np.mean)(
+                                                  [r[k] for r in rows])) for k in keys},
                                      "stretch_max": float(max(r["stretch_max"] for r in rows)),
                                      "per_frame": rows}
+        if method == "oracle":
+            report["methods"][method]["binding_mm"] = {"mean": 1e3 * float(bind.mean()), "max": 1e3 * float(bind.max())}
         if sub.labels is not None:
             # pooled over every frame and view: which pixels the masked error comes from
             report["methods"][method]["regions"] = {
@@ -277,7 +283,7 @@ def evaluate_motion(av, subject_root, name: str, material, stepper: str = "class
                                     "psnr_masked_db": p["psnr_masked"] - report["methods"][m]["mean"]["psnr_masked"],
                                     **({"psnr_cloth_db": p["psnr_cloth"] - report["methods"][m]["mean"]["psnr_cloth"]}
                                        if "psnr_cloth" in p else {})}
-                                for m in report["methods"] if m != "physics"}
+                                for m in report["methods"] if m not in ("physics", "oracle")}  # a bound, not a baseline
     if out is not None:
         write_figures(report, strips, Path(out))
     return report

@@ -120,7 +120,8 @@ def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpip
                                                             eps=c.collision_eps, kappa=1.0, radius=0.05),
         "dist": c.lambda_dist * distance_loss(geo["body_c"], rest_b),
         # against the template's pattern (no learned offsets), so the rest shape cannot shrink to meet it
-        "edge": c.lambda_edge * edge_length_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest_shape().detach()),
+        "edge": (c.lambda_edge * edge_length_loss(geo["cloth_c"], av.cloth_faces, av.cloth_rest_shape().detach())
+                 if c.lambda_edge else geo["cloth_c"].new_zeros(())),
         "pose": c.lambda_pose * (((av.pose(t) - av.rotvec0[t]) ** 2).mean() + ((av.root(t) - av.root0[t]) ** 2).mean()),
         "pose_smooth": c.lambda_pose_smooth * pose_smoothness(*av.pose_correction()),
     }

@@ -28,7 +28,7 @@ data curvature (central differences of D at the optimum, steps of log 1.5) is sc
 n_eff / T. The report gives that curvature, the prior's, the data weight c / (c + 1/sigma^2)
 and the posterior's relative standard error; a ratio whose data weight is below 1/2 is reported
 as not determined by the motion. Why: on the demo's reconstructions the residual's correlation
-from one frame to the next is 0.99 and n_eff is about 1.5 of 24 frames; counted as 24, every
+from one frame to the next is 0.99 and n_eff is 1.5-1.6 of 24 frames; counted as 24, every
 ratio read as determined (data weight 0.8) while the three-subject study
 (tools/material_study.py) found them 2-13x off. The search itself keeps the weight T (the point
 estimate is unchanged; a fit that trusted n_eff would stay nearer the prior's centre).
@@ -62,9 +62,12 @@ def effective_frames(residual: np.ndarray) -> float:
     """The number of independent frames that a rollout's residual (T,N,3) m, rollout minus
     target, is worth: T / (1 + 2 sum_k rho_k), rho_k the lag-k correlation of the frames'
     residual vectors (mean over frame pairs of the dot product over vertices, over the mean
-    squared residual), summed while positive (Geyer's initial positive sequence). T for errors
-    independent from frame to frame, 1 for the same error in every frame; clipped to [1, T]."""
+    squared residual), summed up to the first lag that is not positive (a truncation after
+    Geyer's). T for errors independent from frame to frame, 1 for the same error in every
+    frame; clipped to [1, T]. PicaError for a residual that is not finite."""
     r = np.asarray(residual, np.float64).reshape(len(residual), -1)
+    if not np.isfinite(r).all():
+        raise PicaError("effective_frames: the rollout's residual is not finite")
     n = len(r)
     c0 = float((r * r).sum(1).mean())
     if n < 2 or c0 == 0.0:
@@ -112,16 +115,19 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
         return replace(base, density=rho, stretch=float(s[0]), shear=float(s[1]), bending=float(s[2]))
 
     cache: dict = {}
-    best: dict = {"mse": math.inf, "key": None, "x": None}  # the best rollout so far, for its residual
+    last: dict = {"key": None, "x": None, "runs": 0}  # the latest new rollout, and how many were run
+    best: dict = {"objective": math.inf, "key": None, "x": None}  # the rollout of the best objective so far
     bar = tqdm(total=evals + 7, desc="material fit [rollout]", disable=not progress, leave=False)
 
+    def key_of(theta) -> tuple:
+        return tuple(np.round(np.clip(theta, lo, hi), 12))
+
     def mse(theta) -> float:
-        key = tuple(np.round(np.clip(theta, lo, hi), 12))
+        key = key_of(theta)
         if key not in cache:
             x = np.asarray(simulate(material(np.array(key))), np.float64)
             cache[key] = float(((x - target) ** 2).sum(-1).mean()) if np.isfinite(x).all() else math.inf
-            if cache[key] < best["mse"]:
-                best.update(mse=cache[key], key=key, x=x)
+            last.update(key=key, x=x, runs=last["runs"] + 1)
             bar.update(1)
         return cache[key]
 
@@ -136,16 +142,20 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
 
     def objective(theta) -> float:
         prior = 0.0 if math.isinf(sigma) else 0.5 * float((((np.clip(theta, lo, hi) - theta0) / sigma) ** 2).sum())
-        return data(theta) + prior
+        value = data(theta) + prior
+        if value < best["objective"] and last["key"] == key_of(theta):  # keep its residual (effective_frames)
+            best.update(objective=value, key=last["key"], x=last["x"])
+        return value
 
     simplex = start + np.vstack([np.zeros(3), np.eye(3) * math.log(2.0)])
     res = minimize(objective, start, method="Nelder-Mead",
                    options={"maxfev": evals, "xatol": 0.02, "fatol": 1e-3, "initial_simplex": simplex})
     theta = np.clip(res.x, lo, hi)
-    mse(theta)
-    key = tuple(np.round(theta, 12))
-    x_opt = best["x"] if best["key"] == key else np.asarray(simulate(material(theta)), np.float64)
-    n_eff = effective_frames(x_opt - target)
+    if best["key"] != key_of(theta):  # Nelder-Mead returns its best point, so this is rare: simulate it again
+        cache.pop(key_of(theta), None)
+        mse(theta)
+        best.update(key=last["key"], x=last["x"])
+    n_eff = effective_frames(best["x"] - target)
     h = CURVATURE_STEP
     curv = np.array([max(0.0, (data(theta + h * e) + data(theta - h * e) - 2.0 * data(theta)) / h ** 2)
                      for e in np.eye(3)]) * (n_eff / n)
@@ -169,7 +179,7 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
                       "initial": float(objective(start)), "final": float(objective(theta)),
                       "unit": "rms: the rollout's root mean squared vertex distance to the target, mm; "
                               "initial/final: data + prior terms in nats (module docstring)"},
-        "iterations": int(res.nit), "evaluations": len(cache), "steps": n - 1, "frames": n,
+        "iterations": int(res.nit), "evaluations": last["runs"], "steps": n - 1, "frames": n,
         "converged": bool(res.success), "stop_reason": str(res.message), "seconds": time.perf_counter() - t0,
         "curvature": dict(zip(RATIOS, curv.tolist())),
         "curvature_unit": "nats per (log unit)^2, the frames counted as effective_frames",

@@ -1,4 +1,5 @@
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -7,6 +8,13 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 os.environ.setdefault("PICA_TI_ARCH", "cpu")
+
+# A shell without job control starts background jobs (`pytest &`, `nohup ... &`) with SIGINT
+# ignored, and an ignored signal stays ignored in every child: the Ctrl-C tests (tests/
+# test_interrupt.py, test_simulate.py) then saw nothing interrupted and failed or skipped. The
+# suite takes SIGINT back; the tools it starts inherit a default SIGINT from it.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 #: a whole-run override of every test's precision (the splatter's other-precision child run)
 ENV_TEST_PRECISION = "PICA_TI_TEST_PRECISION"

@@ -34,6 +34,11 @@ METHODS = {
     # skirt once the solve was fused (session 14): n4 f2 read 0.34 mm, n5 f2 0.25, n6 f2 0.21
     "classical-n5": Method("classical", dict(newton_iters=5, first_pass_iters=2, cg_iters=64),
                            "implicit n5 cg64 (first pass 2)"),
+    # the cheapest of a sweep at the reference's quality on the 4,879-vertex skirt (session 16,
+    # one run against the default's 454 / 434 ms at 0.297 mm): n7 f3 cg64 274 ms at 0.295 mm,
+    # n8 f3 cg64 300 ms at 0.264, n7 f3 cg48 226 ms at 0.330, n6 f3 cg64 0.35, n5 f2 cg64 0.57
+    "classical-n7f3": Method("classical", dict(newton_iters=7, first_pass_iters=3, cg_iters=64),
+                             "implicit n7 cg64 (first pass 3)"),
     "classical-n3-cg96": Method("classical", dict(newton_iters=3, cg_iters=96), "implicit n3 cg100"),
     "classical-n2": Method("classical", dict(newton_iters=2, first_pass_iters=1, cg_iters=64),
                            "implicit n2 cg64 (first pass 1)"),
@@ -85,7 +90,7 @@ COMPARE_DEFAULT = ("reference", "classical", "classical-n5", "classical-n3", "cl
                    "classical-2grid", "neural", "neural-raw", "neural+c128", "neural+cycle1", "neural+cycle", "neural+cycle4",
                    "jacobi+cycle", "jacobi+cycle4", "jacobi+c128", "skinned")
 #: the cloth benchmark's rows (after the reference), in order
-BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-n5",
+BENCH_DEFAULT = ("classical-n1", "classical-n2-cg48", "classical-n3-cg96", "classical", "classical-n5", "classical-n7f3",
                  "classical-pcg2", "classical-n3", "classical-n3-pcg2", "classical-direct", "explicit",
                  "classical-2grid", "neural+cycle", "neural+c128", "neural", "neural-compiled", "neural-raw",
                  "neural+n1")

@@ -56,20 +56,24 @@ def variant_scene(name: str, change: dict, path: Path) -> Path:
     return path
 
 
+def true_material(root: Path) -> dict:
+    """The garment's true material of the subject in demo folder ``root`` (its gt/material.json)."""
+    return next(iter(json.loads((root / "subject" / "gt" / "material.json").read_text())["garments"].values()))
+
+
 def study_row(name: str, root: Path, motion: str) -> dict:
     """One subject's row from its demo folder ``root`` and its extra evaluations."""
-    truth = json.loads((root / "subject" / "gt" / "material.json").read_text())["garments"]
-    truth = next(iter(truth.values()))
+    truth = true_material(root)
     fitted = json.loads((root / "fit" / "material.json").read_text())
     fm = fitted["material"]
     err = {k: (fm[k] / fm["density"]) / (truth[k] / truth["density"]) - 1 for k in RATIOS}
     status = fitted["fit"].get("status", {})
-    for sfx in ("_default_material", "_true_material"):
-        got = json.loads((root / f"evaluation{sfx}" / "report.json").read_text())["motion"]
-        if got != motion:
-            raise ValueError(f"evaluation{sfx} scored test motion {got!r}, not {motion!r} (remove it to rescore)")
-    ev = {m: json.loads((root / f"evaluation{sfx}" / "report.json").read_text())
-          for m, sfx in (("fitted", ""), ("default", "_default_material"), ("true", "_true_material"))}
+    ev = {}
+    for m, sfx in (("fitted", ""), ("default", "_default_material"), ("true", "_true_material")):
+        ev[m] = json.loads((root / f"evaluation{sfx}" / "report.json").read_text())
+        if ev[m]["motion"] != motion:
+            raise ValueError(f"evaluation{sfx} scored test motion {ev[m]['motion']!r}, not {motion!r} "
+                             "(remove it to rescore)")
     held = {f"physics_{m}_material": {k: r["methods"]["physics"]["mean"][k] for k in ("cloth_error_mm", "psnr_masked")}
             for m, r in ev.items()}
     for b in ("lbs", "nearest"):
@@ -135,7 +139,7 @@ def main(argv=None) -> int:
                   "continue", file=sys.stderr)
             return rc
         try:
-            true_m = next(iter(json.loads((root / "subject" / "gt" / "material.json").read_text())["garments"].values()))
+            true_m = true_material(root)
         except (OSError, KeyError, StopIteration, json.JSONDecodeError) as e:
             print(f"error: {root / 'subject' / 'gt' / 'material.json'}: no true material ({e})", file=sys.stderr)
             return 2

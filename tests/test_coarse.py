@@ -16,8 +16,8 @@ from pica_ti.cloth.model import ClothModel
 from pica_ti.cloth.energy import GRAVITY, ContactSet, StepInputs
 from pica_ti.cloth.material import Material
 from pica_ti.kernels.energy import ClothKernels
-from pica_ti.cloth.twogrid import (GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction, jacobi_smooth,
-                            two_grid_cycle)
+from pica_ti.cloth.twogrid import (GalerkinPlan, _smooth_steps, cluster_labels, coarse_correction,
+                                  coarse_step_dense, jacobi_smooth, two_grid_cycle)
 
 from test_mass_spring import sheet  # noqa: E402 - the shared grid builder
 
@@ -92,6 +92,26 @@ def test_galerkin_matrix_matches_hessian_vector_products():
                 ref[3 * c2:3 * c2 + 3, 3 * c + k] = y[lab == c2].sum(0)
     np.testing.assert_allclose(Hc, ref, rtol=1e-10, atol=1e-8 * np.abs(ref).max())
     assert np.abs(Hc - Hc.T).max() <= 1e-9 * np.abs(Hc).max()
+
+
+@pytest.mark.skipif(not F64, reason="exact comparison needs f64")
+def test_the_one_launch_banded_step_is_the_dense_lapack_step():
+    """The coarse step the cycle takes (banded Galerkin matrix in clusters renumbered by
+    reverse Cuthill-McKee, Cholesky in a kernel, line search on the kernels' buffers) against
+    the host path (dense matrix, LAPACK solve, energies of host points): the same point to
+    1e-10 m, for few and many clusters, with and without contacts. A band whose off-diagonal
+    pairs are summed instead of averaged with their transposes moves the point by 7 mm."""
+    for seed, C, contacts in ((0, 6, True), (1, 20, True), (2, 20, False), (3, 0, True)):
+        m, K, inputs, x = case(seed=seed, contacts=contacts)
+        C = C or int((~m.pinned).sum())  # one cluster per free vertex: the full Newton step
+        lab = cluster_labels(m.rest, m.faces, m.pinned, C)
+        K.set_inputs(inputs)
+        ref = coarse_step_dense(K, m, x, lab)
+        got = coarse_correction(K, m, inputs, x, lab, iterations=1)
+        assert np.abs(ref - x).max() > 1e-4  # the step moves
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10)
+        band = GalerkinPlan(m, lab, C).band()
+        assert band.bw < 3 * C - 1 or C < 3  # a band narrower than the matrix where there is room
 
 
 @pytest.mark.skipif(not F64, reason="exact comparison needs f64")

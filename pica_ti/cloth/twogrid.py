@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.sparse import csc_matrix, csr_matrix
-from scipy.sparse.csgraph import shortest_path
+from scipy.sparse.csgraph import reverse_cuthill_mckee, shortest_path
 
 from pica_ti import runtime
 from pica_ti.mesh import topology as mesh_ops
@@ -69,6 +69,8 @@ class GalerkinPlan:
         import taichi as ti
 
         self.C = C
+        self.labels = np.asarray(labels, np.int64).copy()
+        self._band = None
         n3 = 3 * C
         r3 = np.arange(3)
         rows, cols = [], []  # (flat index into the 3C x 3C matrix, index into the values)
@@ -144,6 +146,37 @@ class GalerkinPlan:
         return (self.A @ values).reshape(n3, n3)
 
 
+    def band(self):
+        """The plan as a banded coarse matrix for the one-launch coarse step
+        (:class:`pica_ti.kernels.energy.GalerkinBand`, built on first use). The clusters are
+        renumbered by reverse Cuthill-McKee on their adjacency, which keeps the band narrow
+        (measured on the 984-vertex benchmark skirt at 128 clusters: half-bandwidth 22
+        clusters against 117 in the seeds' order), so the Cholesky factor costs about
+        3C (3b)^2 / 2 multiply-adds instead of (3C)^3 / 6. Each off-diagonal entry is averaged
+        with its transpose, as the dense path symmetrises."""
+        if self._band is None:
+            from pica_ti.kernels.energy import GalerkinBand
+
+            C, n3 = self.C, 3 * self.C
+            csr = self.A.tocsr()
+            flat = np.flatnonzero(np.diff(csr.indptr))  # the dense entries some value reaches
+            R, Cc = flat // n3, flat % n3
+            adj = csr_matrix((np.ones(len(flat)), (R // 3, Cc // 3)), shape=(C, C))
+            order = reverse_cuthill_mckee(adj, symmetric_mode=True)
+            pos = np.empty(C, np.int64)
+            pos[order] = np.arange(C)
+            pr, pc = 3 * pos[R // 3] + R % 3, 3 * pos[Cc // 3] + Cc % 3
+            hi, lo = np.maximum(pr, pc), np.minimum(pr, pc)
+            bw = int((hi - lo).max()) if len(flat) else 0
+            slot = hi * (bw + 1) + (hi - lo)
+            S = csr_matrix((np.where(pr == pc, 1.0, 0.5), (slot, flat)), shape=(n3 * (bw + 1), n3 * n3))
+            Ab = (S @ csr).tocsr()
+            Ab.sum_duplicates()
+            Ab.sort_indices()
+            self._band = GalerkinBand(self.labels, self.spr, self.hin, self.free, self.n_values, Ab.indptr,
+                                      Ab.indices, Ab.data, bw, pos)
+        return self._band
+
 def _ndarray(dtype, data: np.ndarray):
     """A Taichi ndarray holding ``data`` (at least one element, so empty selections work)."""
     import taichi as ti
@@ -203,33 +236,67 @@ def _coarse_steps(K, model, x: np.ndarray, labels: np.ndarray, iterations: int) 
     C = int(labels.max()) + 1
     if C < 1:
         return x
-    x = x.copy()
-    moving = labels >= 0
+    band = galerkin_plan(K, model, labels, C).band()
+    K.set_x(x)
+    held = K.as_held(x)
+    _coarse_on_device(K, band, iterations)
+    return x + (K.get_x() - held)  # rows that never move (pins) keep their exact values
+
+
+def _coarse_on_device(K, band, iterations: int) -> float:
+    """``iterations`` Galerkin Newton steps from the kernels' x, which they leave at the
+    result: per step one launch for the direction (:meth:`ClothKernels.coarse_direction`) and
+    one per line-search trial. Returns the energy at the result (J)."""
+    E = None
     for _ in range(iterations):
-        g = K.gradient(x, free_only=True)
-        K.update_hessian()
-        gc = np.stack([np.bincount(labels[moving], g[moving, k], C) for k in range(3)], 1).ravel()
-        Hc = galerkin_plan(K, model, labels, C).assemble(K)
-        Hc = 0.5 * (Hc + Hc.T)
-        try:
-            d = -np.linalg.solve(Hc + 1e-12 * np.trace(Hc) / len(Hc) * np.eye(len(Hc)), gc)
-        except np.linalg.LinAlgError:
+        ok, slope, E0 = K.coarse_direction(band)
+        E = E0
+        if not ok or not slope < 0:
             break
-        slope = float(gc @ d)
-        if not slope < 0:
-            break
-        step = np.zeros_like(x)
-        step[moving] = d.reshape(C, 3)[labels[moving]]
-        E0 = K.energy()  # x is still loaded (the gradient set it)
         alpha, moved = 1.0, False
         for _ in range(12):
-            xn = x + alpha * step
-            if K.energy(xn) <= E0 + 1e-4 * alpha * slope:
-                x, moved = xn, True
+            En = K.trial_energy(alpha)
+            if En <= E0 + 1e-4 * alpha * slope:
+                E, moved = En, True
                 break
             alpha *= 0.5
         if not moved:
+            K.restore_x0()
             break
+    return K.energy() if E is None else E
+
+
+def coarse_step_dense(K, model, x: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """One Galerkin Newton step as :func:`coarse_correction` takes it, on the host: the dense
+    (3C, 3C) matrix from :meth:`GalerkinPlan.assemble`, LAPACK's solve, the line search over
+    whole-energy evaluations. The independent reference of the one-launch banded step (tests,
+    ``tools/bench.py``); K holds the inputs."""
+    C = int(labels.max()) + 1
+    if C < 1:
+        return x
+    x = x.copy()
+    moving = labels >= 0
+    g = K.gradient(x, free_only=True)
+    K.update_hessian()
+    gc = np.stack([np.bincount(labels[moving], g[moving, k], C) for k in range(3)], 1).ravel()
+    Hc = galerkin_plan(K, model, labels, C).assemble(K)
+    Hc = 0.5 * (Hc + Hc.T)
+    try:
+        d = -np.linalg.solve(Hc + 1e-12 * np.trace(Hc) / len(Hc) * np.eye(len(Hc)), gc)
+    except np.linalg.LinAlgError:
+        return x
+    slope = float(gc @ d)
+    if not slope < 0:
+        return x
+    step = np.zeros_like(x)
+    step[moving] = d.reshape(C, 3)[labels[moving]]
+    E0 = K.energy()  # x is still loaded (the gradient set it)
+    alpha = 1.0
+    for _ in range(12):
+        xn = x + alpha * step
+        if K.energy(xn) <= E0 + 1e-4 * alpha * slope:
+            return xn
+        alpha *= 0.5
     return x
 
 
@@ -243,12 +310,19 @@ def two_grid_cycle(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarr
     Each coarse step assembles and factors its own Hessian: reusing the first step's factor
     was faster but less accurate (NOTES.md, "Reusing the first coarse step's Cholesky factor")."""
     K.set_inputs(inputs)  # once: every stage below evaluates the same energy
-    x = _coarse_steps(K, model, x, labels, 1)
+    C = int(labels.max()) + 1
+    if C < 1:
+        return x if not smooth else _smooth_steps(K, x, smooth * sweeps)
+    band = galerkin_plan(K, model, labels, C).band()
+    # the stages hand the point over in the kernels' buffers, and each the energy there
+    K.set_x(x)
+    held = K.as_held(x)
+    E = _coarse_on_device(K, band, 1)
     if smooth:
         for _ in range(sweeps):
-            x = _smooth_steps(K, x, smooth)
-            x = _coarse_steps(K, model, x, labels, 1)
-    return x
+            E = _smooth_on_device(K, smooth, E)
+            E = _coarse_on_device(K, band, 1)
+    return x + (K.get_x() - held)
 
 
 def jacobi_smooth(K, inputs: StepInputs, x: np.ndarray, steps: int) -> np.ndarray:
@@ -268,8 +342,16 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
     if not steps:
         return x.copy()
     K.set_x(x)
-    x_in = K.get_x()  # x as the kernels hold it
-    E0 = K.energy()
+    held = K.as_held(x)
+    _smooth_on_device(K, steps)
+    return x + (K.get_x() - held)
+
+
+def _smooth_on_device(K, steps: int, E0: float | None = None) -> float:
+    """``steps`` smoothing steps from the kernels' x (energy ``E0`` there, or evaluated),
+    leaving them at the last accepted point; returns its energy (J)."""
+    if E0 is None:
+        E0 = K.energy()
     for _ in range(steps):
         slope = K.jacobi_direction()  # the free gradient, the direction and x0 = x, one launch
         if not (np.isfinite(slope) and slope < 0):
@@ -284,4 +366,4 @@ def _smooth_steps(K, x: np.ndarray, steps: int) -> np.ndarray:
         if not moved:
             K.restore_x0()  # back to the last accepted point
             break
-    return x + (K.get_x() - x_in)
+    return E0

@@ -349,12 +349,10 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         for v in range(n):
             x0[v] = x[v]
 
-    @ti.kernel
-    def galerkin_values(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf,
-                        hg: Vf, hc: Sf, D: Mf, out: Sf):
-        """The element values the coarse (Galerkin) matrix sums, one write each (no atomics):
-        the 9 entries of each selected spring block, then c g g^T (12 x 12) of each selected
-        hinge, then the 9 entries of each listed vertex's diagonal block (after ``hessian``)."""
+    @ti.func
+    def galerkin_values_f(ms, mh, mf, spr_sel: ti.template(), hin_sel: ti.template(), free_sel: ti.template(),
+                          Hs: ti.template(), hg: ti.template(), hc: ti.template(), D: ti.template(),
+                          out: ti.template()):
         ti.loop_config(serialize=serial)
         for q in range(ms):
             H = Hs[spr_sel[q]]
@@ -382,15 +380,116 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                     out[off2 + 9 * q + 3 * r + c] = Dv[r, c]
 
     @ti.kernel
-    def galerkin_sum(rows: ti.i32, rptr: If, ridx: If, rsign: Sf, values: Sf, out: Df):
-        """out[i] = sum_k rsign[k] values[ridx[k]] over row i's entries k (CSR; f64 sums): the
-        Galerkin matrix's entries from the element values, one write per entry, no atomics."""
+    def galerkin_values(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf,
+                        hg: Vf, hc: Sf, D: Mf, out: Sf):
+        """The element values the coarse (Galerkin) matrix sums, one write each (no atomics):
+        the 9 entries of each selected spring block, then c g g^T (12 x 12) of each selected
+        hinge, then the 9 entries of each listed vertex's diagonal block (after ``hessian``)."""
+        galerkin_values_f(ms, mh, mf, spr_sel, hin_sel, free_sel, Hs, hg, hc, D, out)
+
+    @ti.func
+    def galerkin_sum_f(rows, rptr: ti.template(), ridx: ti.template(), rsign: ti.template(), values: ti.template(),
+                       out: ti.template()):
         ti.loop_config(serialize=serial)
         for i in range(rows):
             a = ti.cast(0.0, ti.f64)
             for k in range(rptr[i], rptr[i + 1]):
                 a += ti.cast(rsign[k] * values[ridx[k]], ti.f64)
             out[i] = a
+
+    @ti.kernel
+    def galerkin_sum(rows: ti.i32, rptr: If, ridx: If, rsign: Sf, values: Sf, out: Df):
+        """out[i] = sum_k rsign[k] values[ridx[k]] over row i's entries k (CSR; f64 sums): the
+        Galerkin matrix's entries from the element values, one write per entry, no atomics."""
+        galerkin_sum_f(rows, rptr, ridx, rsign, values, out)
+
+    @ti.func
+    def band_cholesky_solve_f(n, b, band: ti.template(), rhs: ti.template(), sol: ti.template()):
+        """Solve A sol = rhs for the symmetric positive definite (n, n) matrix A of half-bandwidth
+        b held in ``band`` (row i's entries A[i, j], i - b <= j <= i, at i * (b + 1) + i - j;
+        overwritten by its Cholesky factor L), all f64, on one thread: n b^2 / 2 multiply-adds
+        where a dense factor takes n^3 / 6. Returns 0 where a pivot is not positive (A not
+        positive definite; sol is then left unset), else 1."""
+        w = b + 1
+        tr = ti.cast(0.0, ti.f64)
+        for i in range(n):
+            tr += band[i * w]
+        reg = 1e-12 * tr / ti.max(n, 1)  # the dense path's guard against an exactly singular A
+        ok = 1
+        for i in range(n):
+            if ok == 1:
+                lo = ti.max(0, i - b)
+                for j in range(lo, i + 1):
+                    s = band[i * w + i - j]
+                    for k in range(lo, j):
+                        s -= band[i * w + i - k] * band[j * w + j - k]
+                    if j == i:
+                        s += reg
+                        if s > 0.0:
+                            band[i * w] = ti.sqrt(s)
+                        else:
+                            ok = 0
+                    else:
+                        band[i * w + i - j] = s / band[j * w]
+        if ok == 1:
+            for i in range(n):  # L y = rhs
+                s = rhs[i]
+                for k in range(ti.max(0, i - b), i):
+                    s -= band[i * w + i - k] * sol[k]
+                sol[i] = s / band[i * w]
+            for t in range(n):  # L^T sol = y
+                i = n - 1 - t
+                s = sol[i]
+                for k in range(i + 1, ti.min(n, i + b + 1)):
+                    s -= band[k * w + k - i] * sol[k]
+                sol[i] = s / band[i * w]
+        return ok
+
+    @ti.kernel
+    def coarse_direction(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf,
+                         spr_kind: If, hin: I4, hin_rest: Sf, hin_k: Sf, mass: Sf, pinned: If, vptr: If, vslot: If,
+                         slot_v: Vf, slot_m: Mf, Hs: Mf, hg: Vf, hc: Sf, D: Mf, Pinv: Mf, x: Vf, xt: Vf, xtil: Vf,
+                         cp: Vf, cn: Vf, cw: Vf, cact: If, clam: Sf, grad: Vf, dx: Vf, x0: Vf, ms: ti.i32,
+                         mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, values: Sf, slots: ti.i32,
+                         rptr: If, ridx: If, rsign: Sf, band: Df, nc: ti.i32, bw: ti.i32, cpos: If, cstart: If,
+                         cmem: If, cl: If, rhs: Df, sol: Df):
+        """One coarse (Galerkin) Newton direction at x in one launch: the free gradient and the
+        PSD Hessian, the banded Galerkin matrix P^T H P (clusters in ``cpos`` order, see
+        :class:`GalerkinBand`), its Cholesky solve against -P^T grad, then dx = P d, x0 = x
+        and the energy terms at x (in acc). red[0] = grad . dx, red[1] = 1 if the matrix was
+        positive definite (else dx = 0)."""
+        gradient_f(ns, nh, n, 1, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, pinned, vptr, vslot,
+                   slot_v, x, xt, xtil, cp, cn, cw, cact, clam, grad)
+        hessian_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_k, mass, pinned, vptr, vslot, slot_m, Hs, hg,
+                  hc, D, Pinv, x, xt, cp, cn, cw, cact, clam)
+        galerkin_values_f(ms, mh, mf, spr_sel, hin_sel, free_sel, Hs, hg, hc, D, values)
+        galerkin_sum_f(slots, rptr, ridx, rsign, values, band)
+        ti.loop_config(serialize=True)
+        for _ in range(1):  # the coarse system is small: one thread, no launches inside
+            for c in range(nc):
+                g = ti.Vector.zero(ti.f64, 3)
+                for k in range(cstart[c], cstart[c + 1]):
+                    g += ti.cast(grad[cmem[k]], ti.f64)
+                for d in ti.static(range(3)):
+                    rhs[3 * cpos[c] + d] = -g[d]
+            ok = band_cholesky_solve_f(3 * nc, bw, band, rhs, sol)
+            slope = ti.cast(0.0, ti.f64)
+            if ok == 1:
+                for i in range(3 * nc):
+                    slope -= rhs[i] * sol[i]
+            red[0][None] = slope
+            red[1][None] = ti.cast(ok, ti.f64)
+        ti.loop_config(serialize=serial)
+        for v in range(n):
+            c = cl[v]
+            step = ti.Vector.zero(real, 3)
+            if c >= 0 and red[1][None] == 1.0:
+                q = 3 * cpos[c]
+                step = ti.Vector([sol[q], sol[q + 1], sol[q + 2]], dt=real)
+            dx[v] = step
+            x0[v] = x[v]
+        energy_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, x, xt, xtil, cp, cn, cw,
+                 cact, clam)
 
     @ti.func
     def matvec(ns, nh, n, spr: ti.template(), Hs: ti.template(), hin: ti.template(), hg: ti.template(),
@@ -763,7 +862,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
 
     return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
                 jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
-                galerkin_sum=galerkin_sum, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
+                galerkin_sum=galerkin_sum, coarse_direction=coarse_direction, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
                 pcg_fused=pcg_fused, newton_fused=newton_fused, trial_energy=trial_energy, pcg2_start=pcg2_start,
                 pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
                 vec3=vec3, mat3=mat3)
@@ -808,6 +907,59 @@ class CoarseSpace:
     def set_inverse(self, Ainv: np.ndarray) -> None:
         """The inverse (3C, 3C) of this Hessian's Galerkin matrix."""
         self.Ainv.from_numpy(np.ascontiguousarray(Ainv, dtype=self.np_real))
+
+
+class GalerkinBand:
+    """Taichi buffers of one garment's banded Galerkin plan, for :meth:`ClothKernels.coarse_direction`.
+
+    The coarse matrix P^T H P (3C, 3C) is held as its lower band after the clusters are
+    renumbered (``cpos[c]``: cluster c's position; a bandwidth-reducing order such as reverse
+    Cuthill-McKee keeps ``bw``, the half-bandwidth in coarse unknowns, small). Its band
+    entries are sums of element values: ``rptr``/``ridx``/``rsign`` (CSR over the band slots
+    i * (bw + 1) + i - j) of the values ``galerkin_values`` writes for the springs
+    ``spr_sel``, hinges ``hin_sel`` and vertices ``free_sel``, each off-diagonal pair already
+    averaged with its transpose. ``cstart``/``cmem``: the member lists of the clusters;
+    ``labels`` (N,): each vertex's cluster, -1 for pinned. Built by
+    :meth:`pica_ti.cloth.twogrid.GalerkinPlan.band`."""
+
+    def __init__(self, labels, spr_sel, hin_sel, free_sel, n_values: int, rptr, ridx, rsign, bw: int, cpos):
+        real = runtime.real()
+        np_real = runtime.ensure().numpy_dtype
+        labels = np.asarray(labels, np.int64)
+        self.C = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
+        if self.C < 1:
+            raise PicaError("coarse step: no free vertex to cluster")
+        self.bw = int(bw)
+        self.n = 3 * self.C
+        self.slots = self.n * (self.bw + 1)
+        if len(rptr) != self.slots + 1:
+            raise PicaError(f"coarse step: the band plan has {len(rptr) - 1} rows, expected {self.slots}")
+
+        def nd(dtype, a):
+            a = np.ascontiguousarray(a)
+            out = ti.ndarray(dtype, shape=max(len(a), 1))
+            if len(a):
+                out.from_numpy(a)
+            return out
+
+        self.ms, self.mh, self.mf = len(spr_sel), len(hin_sel), len(free_sel)
+        self.spr_sel = nd(ti.i32, np.asarray(spr_sel, np.int32))
+        self.hin_sel = nd(ti.i32, np.asarray(hin_sel, np.int32))
+        self.free_sel = nd(ti.i32, np.asarray(free_sel, np.int32))
+        self.values = ti.ndarray(real, shape=max(int(n_values), 1))
+        self.rptr = nd(ti.i32, np.asarray(rptr, np.int32))
+        self.ridx = nd(ti.i32, np.asarray(ridx, np.int32))
+        self.rsign = nd(real, np.asarray(rsign, np_real))
+        self.band = ti.ndarray(ti.f64, shape=max(self.slots, 1))
+        self.cpos = nd(ti.i32, np.asarray(cpos, np.int32))
+        members = np.flatnonzero(labels >= 0)
+        members = members[np.argsort(labels[members], kind="stable")]
+        start = np.concatenate([[0], np.cumsum(np.bincount(labels[labels >= 0], minlength=self.C))])
+        self.cstart = nd(ti.i32, start.astype(np.int32))
+        self.cmem = nd(ti.i32, members.astype(np.int32))
+        self.cl = nd(ti.i32, labels.astype(np.int32))
+        self.rhs = ti.ndarray(ti.f64, shape=self.n)
+        self.sol = ti.ndarray(ti.f64, shape=self.n)
 
 
 class ClothKernels:
@@ -911,6 +1063,11 @@ class ClothKernels:
 
     def get_x(self) -> np.ndarray:
         return self.x.to_numpy().astype(np.float64)
+
+    def as_held(self, x) -> np.ndarray:
+        """``x`` (N,3) as :meth:`set_x` leaves it in the kernels (rounded to their precision),
+        float64, without reading it back."""
+        return self._vec(x).astype(np.float64)
 
     # ------------------------------------------------------------------ evaluations
     def energy_terms(self, x=None) -> np.ndarray:
@@ -1057,6 +1214,22 @@ class ClothKernels:
                                self.cg)
         cg = self.cg.to_numpy()
         return int(cg[3]), float(cg[2]), float(cg[4])
+
+    def coarse_direction(self, band: GalerkinBand) -> tuple[bool, float, float]:
+        """The Galerkin Newton direction over ``band``'s clusters at the current x, in one
+        launch (gradient, Hessian, banded coarse matrix, its Cholesky solve, the energy at x);
+        x0 := x, ``self.dx`` := the direction, so :meth:`trial_energy` runs its line search.
+        Returns (positive definite, grad . dx in J, energy at x in J)."""
+        b = band
+        self.k["coarse_direction"](self.NS, self.H, self.N, self.par, self.spr, self.spr_L, self.spr_k,
+                                   self.spr_kind, self.hin, self.hin_rest, self.hin_k, self.mass, self.pinned,
+                                   self.vptr, self.vslot, self.slot_v, self.slot_m, self.Hs, self.hg, self.hc, self.D,
+                                   self.Pinv, self.x, self.xt, self.xtil, self.cp, self.cn, self.cw, self.cact,
+                                   self.clam, self.grad, self.dx, self.x0, b.ms, b.mh, b.mf, b.spr_sel, b.hin_sel,
+                                   b.free_sel, b.values, b.slots, b.rptr, b.ridx, b.rsign, b.band, b.C, b.bw, b.cpos,
+                                   b.cstart, b.cmem, b.cl, b.rhs, b.sol)
+        red = self.k["red"]
+        return float(red[1][None]) == 1.0, float(red[0][None]), float(self._terms().sum())
 
     def trial_energy(self, alpha: float) -> float:
         """x = x0 + alpha dx (:meth:`trial`), then the total potential there in J, in one launch."""

@@ -6,8 +6,8 @@ The network's error on held-out motions is smooth: the garment as a whole lags o
 waist (NOTES.md has the figures), the lowest modes of the cloth, which a few hops of message passing carry
 worst. One Galerkin Newton step on the incremental potential restricted to piecewise-constant
 displacements of ``C`` vertex clusters removes much of it for the cost of one gradient, one
-Hessian evaluation and a dense 3C x 3C solve: with ``C = 1`` it is a rigid translation of all
-free vertices.
+Hessian evaluation and a banded 3C x 3C Cholesky solve, all in one Taichi launch, plus its
+line-search trials. With ``C = 1`` it is a rigid translation of all free vertices.
 
 For ``x + P d`` (P (3N, 3C): vertex i of cluster c moves by d_c; pinned vertices by nothing)
 the step solves ``(P^T H P) d = -P^T g`` on the solver's PSD Hessian approximation H (the
@@ -145,7 +145,6 @@ class GalerkinPlan:
         n3 = 3 * self.C
         return (self.A @ values).reshape(n3, n3)
 
-
     def band(self):
         """The plan as a banded coarse matrix for the one-launch coarse step
         (:class:`pica_ti.kernels.energy.GalerkinBand`, built on first use). The clusters are
@@ -176,6 +175,7 @@ class GalerkinPlan:
             self._band = GalerkinBand(self.labels, self.spr, self.hin, self.free, self.n_values, Ab.indptr,
                                       Ab.indices, Ab.data, bw, pos)
         return self._band
+
 
 def _ndarray(dtype, data: np.ndarray):
     """A Taichi ndarray holding ``data`` (at least one element, so empty selections work)."""
@@ -269,8 +269,8 @@ def _coarse_on_device(K, band, iterations: int) -> float:
 def coarse_step_dense(K, model, x: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """One Galerkin Newton step as :func:`coarse_correction` takes it, on the host: the dense
     (3C, 3C) matrix from :meth:`GalerkinPlan.assemble`, LAPACK's solve, the line search over
-    whole-energy evaluations. The independent reference of the one-launch banded step (tests,
-    ``tools/bench.py``); K holds the inputs."""
+    whole-energy evaluations: the independent reference of the one-launch banded step in the
+    tests. K holds the inputs."""
     C = int(labels.max()) + 1
     if C < 1:
         return x

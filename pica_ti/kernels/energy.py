@@ -24,6 +24,7 @@ from pica_ti import runtime
 from pica_ti.cloth.energy import StepInputs, material_params
 from pica_ti.constants import GRAVITY
 from pica_ti.errors import PicaError
+from pica_ti.kernels.launch import graph_launcher
 
 #: columns of ClothKernels.set_inputs' packed upload: x_prev, x_tilde, pin_target, contact
 #: point, normal and motion (3 each), active, lam
@@ -860,12 +861,18 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             cact[v] = ti.cast(src[v, 18] != 0.0, ti.i32)
             clam[v] = src[v, 19]
 
-    return dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
+    kernels = dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
                 jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
                 galerkin_sum=galerkin_sum, coarse_direction=coarse_direction, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
                 pcg_fused=pcg_fused, newton_fused=newton_fused, trial_energy=trial_energy, pcg2_start=pcg2_start,
-                pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats, acc=acc, red=red,
-                vec3=vec3, mat3=mat3)
+                pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats)
+    # each kernel through a compiled graph (the same code, about a third of the call
+    # overhead), but ``assemble``, which fills a sparse matrix builder, and ``load_inputs``,
+    # which reads a numpy array in place: a graph takes only Taichi ndarrays and scalars
+    out = {name: kern if name in ("assemble", "load_inputs") else graph_launcher(kern)
+           for name, kern in kernels.items()}
+    out.update(acc=acc, red=red, vec3=vec3, mat3=mat3)
+    return out
 
 
 def _slots(model) -> tuple[np.ndarray, np.ndarray]:

@@ -6,7 +6,7 @@ import pytest
 
 from pica_ti.cloth.energy import ContactSet, StepInputs
 from pica_ti.cloth.twogrid import cluster_labels, two_level_preconditioner
-from pica_ti.kernels.energy import ClothKernels, CoarseSpace
+from pica_ti.kernels.energy import ClothKernels
 
 from test_mass_spring import NOBODY, model, sheet  # noqa: E402 - the shared grid builder
 
@@ -42,16 +42,18 @@ def test_two_level_pcg_solves_the_newton_system_in_fewer_iterations():
 
     n_jacobi, x_jacobi = solve()
     labels = cluster_labels(m.rest, m.faces, m.pinned, 32)
-    space = CoarseSpace(labels)
-    assert two_level_preconditioner(K, m, labels, space) is space
+    space = two_level_preconditioner(K, m, labels)
+    assert space is not None and space.factored
     n_two, x_two = solve(space)
     for x in (x_jacobi, x_two):
         assert np.linalg.norm(x - exact) / scale < 2e-3  # both solve the same system
     print("pcg iterations: block Jacobi", n_jacobi, "two-level", n_two)
     assert n_two < 0.5 * n_jacobi, (n_two, n_jacobi)
-    # the bound can fail: with the coarse solve switched off (a zero inverse) the two-level
-    # kernels are block Jacobi again and take its iterations
-    space.set_inverse(np.zeros((3 * space.C, 3 * space.C)))
+    # the bound can fail: with the coarse solve switched off (a factor of 1e30 I, whose
+    # correction is nil) the two-level kernels are block Jacobi again and take its iterations
+    nil = np.zeros(space.slots)
+    nil[::space.bw + 1] = 1e15
+    space.band.from_numpy(nil)
     n_off, x_off = solve(space)
     assert n_off >= 0.9 * n_jacobi, (n_off, n_jacobi)
     assert np.linalg.norm(x_off - exact) / scale < 2e-3

@@ -183,22 +183,19 @@ class ImplicitEulerStepper(Stepper):
 
         return cluster_labels(model.rest, model.faces, model.pinned, self.clusters)
 
-    def _coarse_space(self, model: ClothModel, _body):
-        """(labels, CoarseSpace) of the two-level preconditioner, built once per garment."""
+    def _coarse_space(self, model: ClothModel, _body) -> np.ndarray:
+        """The two-level preconditioner's cluster labels (N,), built once per garment."""
         from pica_ti.cloth.twogrid import cluster_labels
-        from pica_ti.kernels.energy import CoarseSpace
 
-        labels = cluster_labels(model.rest, model.faces, model.pinned, self.coarse_clusters)
-        return labels, (CoarseSpace(labels) if labels.max() >= 0 else None)
+        return cluster_labels(model.rest, model.faces, model.pinned, self.coarse_clusters)
 
     def _coarse(self, K: ClothKernels):
-        """The cluster space with this Hessian's coarse inverse set, or None (no free vertex,
-        or a matrix that is not positive definite): see
+        """The cluster space with this Hessian's coarse matrix factored, or None (no free
+        vertex, or a matrix that is not positive definite): see
         :func:`pica_ti.cloth.twogrid.two_level_preconditioner`."""
         from pica_ti.cloth.twogrid import two_level_preconditioner
 
-        labels, space = self.coarse_cache.get(K.model, None)
-        return None if space is None else two_level_preconditioner(K, K.model, labels, space)
+        return two_level_preconditioner(K, K.model, self.coarse_cache.get(K.model, None))
 
     def _twogrid(self, K: ClothKernels, model, inputs: StepInputs, x: np.ndarray, rep: StepReport,
                  smooth: int) -> np.ndarray:

@@ -119,24 +119,6 @@ class GalerkinPlan:
         self._spr, self._hin, self._free = nd(self.spr), nd(self.hin), nd(self.free)
         self._out = ti.ndarray(runtime.real(), shape=max(self.n_values, 1))
 
-    def assemble_in_kernels(self, K) -> np.ndarray:
-        """:meth:`assemble` with the sum taken in a Taichi kernel (f64), so only the 9 C^2
-        entries leave the device, not every element value (the two-level preconditioner
-        assembles once per Newton iteration; the transfer cost more than the sum)."""
-        if getattr(self, "_rptr", None) is None:
-            import taichi as ti
-
-            csr = self.A.tocsr()
-            self._rptr = _ndarray(ti.i32, csr.indptr.astype(np.int32))
-            self._ridx = _ndarray(ti.i32, csr.indices.astype(np.int32))
-            self._rsign = _ndarray(runtime.real(), csr.data.astype(runtime.ensure().numpy_dtype))
-            self._sum = ti.ndarray(ti.f64, shape=csr.shape[0])
-        K.k["galerkin_values"](len(self.spr), len(self.hin), len(self.free), self._spr, self._hin, self._free,
-                               K.Hs, K.hg, K.hc, K.D, self._out)
-        K.k["galerkin_sum"](self._sum.shape[0], self._rptr, self._ridx, self._rsign, self._out, self._sum)
-        n3 = 3 * self.C
-        return self._sum.to_numpy().reshape(n3, n3)
-
     def assemble(self, K) -> np.ndarray:
         """P^T H P (3C, 3C) from the Hessian blocks the kernels hold (after ``K.update_hessian()``)."""
         K.k["galerkin_values"](len(self.spr), len(self.hin), len(self.free), self._spr, self._hin, self._free,
@@ -196,30 +178,24 @@ def galerkin_plan(K, model, labels: np.ndarray, C: int) -> GalerkinPlan:
     return cached[2]
 
 
-def two_level_preconditioner(K, model, labels: np.ndarray, space):
-    """Set the inverse of the Galerkin matrix P^T H P of K's current Hessian (after
-    ``K.update_hessian()``) on ``space`` (a :class:`pica_ti.kernels.energy.CoarseSpace` of
-    ``labels``) for :meth:`ClothKernels.pcg`; returns ``space``, or None where the matrix is
-    not positive definite (then block Jacobi alone serves).
+def two_level_preconditioner(K, model, labels: np.ndarray):
+    """The cluster space of ``labels`` (N,) with the Galerkin matrix P^T H P of K's current
+    Hessian (after ``K.update_hessian()``) assembled into its band and factored, in one launch
+    (:meth:`pica_ti.kernels.energy.ClothKernels.coarse_factor`), for
+    :meth:`ClothKernels.pcg`; returns the :class:`pica_ti.kernels.energy.GalerkinBand`, or None
+    where there is no free vertex or the matrix is not positive definite (then block Jacobi
+    alone serves).
 
     Block Jacobi damps the error of single vertices but takes O(sqrt N) iterations to move a
     whole garment: the smooth, low-energy modes (a skirt swinging against its pins, a sheet
     sagging) are what PCG converges on last. Piecewise-constant cluster translations hold
     those modes; adding their exact Galerkin solve to the Jacobi preconditioner (additively,
-    so it stays symmetric positive definite) leaves CG the modes between the two. The
-    3C x 3C matrix is summed in a kernel and inverted through its Cholesky factor."""
-    from scipy.linalg.lapack import dpotrf, dpotri
-
-    Hc = galerkin_plan(K, model, labels, space.C).assemble_in_kernels(K)
-    Hc = 0.5 * (Hc + Hc.T)
-    Hc[np.diag_indices_from(Hc)] += 1e-12 * np.trace(Hc) / len(Hc)
-    L, info = dpotrf(Hc, lower=True)
-    if info == 0:
-        Ainv, info = dpotri(L, lower=True)
-    if info != 0:
+    so it stays symmetric positive definite) leaves CG the modes between the two."""
+    C = int(labels.max()) + 1
+    if C < 1:
         return None
-    space.set_inverse(np.tril(Ainv) + np.tril(Ainv, -1).T)
-    return space
+    band = galerkin_plan(K, model, labels, C).band()
+    return band if K.coarse_factor(band) else None
 
 
 def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarray,

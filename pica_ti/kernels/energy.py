@@ -391,6 +391,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
     @ti.func
     def galerkin_sum_f(rows, rptr: ti.template(), ridx: ti.template(), rsign: ti.template(), values: ti.template(),
                        out: ti.template()):
+        """out[i] = sum_k rsign[k] values[ridx[k]] over row i's entries k (CSR; f64 sums): the
+        Galerkin matrix's band entries from the element values, one write per entry, no atomics."""
         ti.loop_config(serialize=serial)
         for i in range(rows):
             a = ti.cast(0.0, ti.f64)
@@ -398,19 +400,12 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 a += ti.cast(rsign[k] * values[ridx[k]], ti.f64)
             out[i] = a
 
-    @ti.kernel
-    def galerkin_sum(rows: ti.i32, rptr: If, ridx: If, rsign: Sf, values: Sf, out: Df):
-        """out[i] = sum_k rsign[k] values[ridx[k]] over row i's entries k (CSR; f64 sums): the
-        Galerkin matrix's entries from the element values, one write per entry, no atomics."""
-        galerkin_sum_f(rows, rptr, ridx, rsign, values, out)
-
     @ti.func
-    def band_cholesky_solve_f(n, b, band: ti.template(), rhs: ti.template(), sol: ti.template()):
-        """Solve A sol = rhs for the symmetric positive definite (n, n) matrix A of half-bandwidth
-        b held in ``band`` (row i's entries A[i, j], i - b <= j <= i, at i * (b + 1) + i - j;
-        overwritten by its Cholesky factor L), all f64, on one thread: n b^2 / 2 multiply-adds
-        where a dense factor takes n^3 / 6. Returns 0 where a pivot is not positive (A not
-        positive definite; sol is then left unset), else 1."""
+    def band_factor_f(n, b, band: ti.template()):
+        """Cholesky factor in place of the symmetric (n, n) matrix A of half-bandwidth b held in
+        ``band`` (row i's entries A[i, j], i - b <= j <= i, at i * (b + 1) + i - j), f64, on one
+        thread: n b^2 / 2 multiply-adds where a dense factor takes n^3 / 6. Returns 0 where a
+        pivot is not positive (A not positive definite), else 1."""
         w = b + 1
         tr = ti.cast(0.0, ti.f64)
         for i in range(n):
@@ -432,19 +427,44 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                             ok = 0
                     else:
                         band[i * w + i - j] = s / band[j * w]
-        if ok == 1:
-            for i in range(n):  # L y = rhs
-                s = rhs[i]
-                for k in range(ti.max(0, i - b), i):
-                    s -= band[i * w + i - k] * sol[k]
-                sol[i] = s / band[i * w]
-            for t in range(n):  # L^T sol = y
-                i = n - 1 - t
-                s = sol[i]
-                for k in range(i + 1, ti.min(n, i + b + 1)):
-                    s -= band[k * w + k - i] * sol[k]
-                sol[i] = s / band[i * w]
         return ok
+
+    @ti.func
+    def band_solve_f(n, b, band: ti.template(), rhs: ti.template(), sol: ti.template()):
+        """sol = A^-1 rhs from ``band_factor_f``'s factor of A (f64, one thread)."""
+        w = b + 1
+        for i in range(n):  # L y = rhs
+            s = rhs[i]
+            for k in range(ti.max(0, i - b), i):
+                s -= band[i * w + i - k] * sol[k]
+            sol[i] = s / band[i * w]
+        for t in range(n):  # L^T sol = y
+            i = n - 1 - t
+            s = sol[i]
+            for k in range(i + 1, ti.min(n, i + b + 1)):
+                s -= band[k * w + k - i] * sol[k]
+            sol[i] = s / band[i * w]
+
+    @ti.func
+    def band_cholesky_solve_f(n, b, band: ti.template(), rhs: ti.template(), sol: ti.template()):
+        """``band_factor_f`` then ``band_solve_f``; returns 0 (sol unset) where A is not
+        positive definite, else 1."""
+        ok = band_factor_f(n, b, band)
+        if ok == 1:
+            band_solve_f(n, b, band, rhs, sol)
+        return ok
+
+    @ti.kernel
+    def coarse_factor(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf, hg: Vf,
+                      hc: Sf, D: Mf, values: Sf, slots: ti.i32, rptr: If, ridx: If, rsign: Sf, band: Df, n3: ti.i32,
+                      bw: ti.i32):
+        """The banded Galerkin matrix of the current Hessian (after ``hessian``), factored in
+        place for the two-level preconditioner; red[1] = 1 if it was positive definite."""
+        galerkin_values_f(ms, mh, mf, spr_sel, hin_sel, free_sel, Hs, hg, hc, D, values)
+        galerkin_sum_f(slots, rptr, ridx, rsign, values, band)
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            red[1][None] = ti.cast(band_factor_f(n3, bw, band), ti.f64)
 
     @ti.kernel
     def coarse_direction(ns: ti.i32, nh: ti.i32, n: ti.i32, par: Sf, spr: I2, spr_L: Sf, spr_k: Sf,
@@ -699,46 +719,43 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
         energy_f(ns, nh, n, par, spr, spr_L, spr_k, spr_kind, hin, hin_rest, hin_k, mass, x, xt, xtil, cp, cn, cw,
                  cact, clam)
 
-    A2 = ti.types.ndarray(dtype=real, ndim=2)
-
     @ti.func
     def precondition_two_level(n, nc, Pinv: ti.template(), r: ti.template(), z: ti.template(), cl: ti.template(),
-                               cstart: ti.template(), cmem: ti.template(), Ainv: ti.template(), rc: ti.template(),
-                               yc: ti.template()):
-        """z = Pinv r + P Ainv P^T r: block Jacobi plus the cluster-space (Galerkin) solve,
-        additive, so the preconditioner stays symmetric positive definite. Restriction runs
-        over clusters and their member lists, the dense solve over rows: one write each, no
-        atomics."""
+                               cstart: ti.template(), cmem: ti.template(), cpos: ti.template(), band: ti.template(),
+                               bw, rc: ti.template(), yc: ti.template()):
+        """z = Pinv r + P A_c^-1 P^T r: block Jacobi plus the cluster-space (Galerkin) solve
+        through ``coarse_factor``'s banded factor, additive, so the preconditioner stays
+        symmetric positive definite. Restriction runs over clusters and their member lists,
+        prolongation over vertices: one write each, no atomics; the two triangular solves
+        (about 2 (3C) (3b) multiply-adds) on one thread."""
         ti.loop_config(serialize=serial)
         for c in range(nc):
-            acc3 = ti.Vector.zero(real, 3)
+            acc3 = ti.Vector.zero(ti.f64, 3)
             for k in range(cstart[c], cstart[c + 1]):
-                acc3 += r[cmem[k]]
+                acc3 += ti.cast(r[cmem[k]], ti.f64)
             for d in ti.static(range(3)):
-                rc[3 * c + d] = acc3[d]
-        ti.loop_config(serialize=serial)
-        for i in range(3 * nc):
-            a = ti.cast(0.0, real)
-            for j in range(3 * nc):
-                a += Ainv[i, j] * rc[j]
-            yc[i] = a
+                rc[3 * cpos[c] + d] = acc3[d]
+        ti.loop_config(serialize=True)
+        for _ in range(1):
+            band_solve_f(3 * nc, bw, band, rc, yc)
         ti.loop_config(serialize=serial)
         for v in range(n):
             zv = Pinv[v] @ r[v]
             c = cl[v]
             if c >= 0:
-                zv += ti.Vector([yc[3 * c], yc[3 * c + 1], yc[3 * c + 2]])
+                q = 3 * cpos[c]
+                zv += ti.Vector([yc[q], yc[q + 1], yc[q + 2]], dt=real)
             z[v] = zv
 
     @ti.kernel
     def pcg2_start(n: ti.i32, nc: ti.i32, grad: Vf, Pinv: Mf, r: Vf, z: Vf, p: Vf, dx: Vf, cl: If, cstart: If,
-                   cmem: If, Ainv: A2, rc: Sf, yc: Sf):
+                   cmem: If, cpos: If, band: Df, bw: ti.i32, rc: Df, yc: Df):
         """pcg_start with the two-level preconditioner."""
         ti.loop_config(serialize=serial)
         for v in range(n):
             r[v] = -grad[v]
             dx[v] = ti.Vector.zero(real, 3)
-        precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, Ainv, rc, yc)
+        precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, cpos, band, bw, rc, yc)
         red[1][None] = 0.0
         red[2][None] = 0.0
         ti.loop_config(serialize=serial)
@@ -750,7 +767,8 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
     @ti.kernel
     def pcg2_block(ns: ti.i32, nh: ti.i32, n: ti.i32, nc: ti.i32, tol2: ti.f64, spr: I2, Hs: Mf, hin: I4, hg: Vf,
                    hc: Sf, pinned: If, vptr: If, vslot: If, slot_v: Vf, D: Mf, Pinv: Mf, p: Vf, Ap: Vf, dx: Vf,
-                   r: Vf, z: Vf, cg: Df, cl: If, cstart: If, cmem: If, Ainv: A2, rc: Sf, yc: Sf):
+                   r: Vf, z: Vf, cg: Df, cl: If, cstart: If, cmem: If, cpos: If, band: Df, bw: ti.i32, rc: Df,
+                   yc: Df):
         """pcg_block with the two-level preconditioner (the same recurrences)."""
         for _ in ti.static(range(CG_BLOCK)):
             matvec(ns, nh, n, spr, Hs, hin, hg, hc, pinned, vptr, vslot, slot_v, D, p, Ap)
@@ -764,7 +782,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             for v in range(n):
                 dx[v] += ti.cast(alpha, real) * p[v]
                 r[v] = r[v] - ti.cast(alpha, real) * Ap[v]
-            precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, Ainv, rc, yc)
+            precondition_two_level(n, nc, Pinv, r, z, cl, cstart, cmem, cpos, band, bw, rc, yc)
             red[1][None] = 0.0
             red[2][None] = 0.0
             ti.loop_config(serialize=serial)
@@ -863,7 +881,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
 
     kernels = dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
                 jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
-                galerkin_sum=galerkin_sum, coarse_direction=coarse_direction, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
+                coarse_direction=coarse_direction, coarse_factor=coarse_factor, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
                 pcg_fused=pcg_fused, newton_fused=newton_fused, trial_energy=trial_energy, pcg2_start=pcg2_start,
                 pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats)
     # each kernel through a compiled graph (the same code, about a third of the call
@@ -883,37 +901,6 @@ def _slots(model) -> tuple[np.ndarray, np.ndarray]:
     counts = np.bincount(owners, minlength=model.num_vertices)
     ptr = np.concatenate([[0], np.cumsum(counts)])
     return ptr.astype(np.int32), order.astype(np.int32)
-
-
-class CoarseSpace:
-    """Taichi buffers of a cluster space for the two-level preconditioner of
-    :meth:`ClothKernels.pcg`: the cluster of each vertex (N,) (-1: pinned, not moved), the
-    member lists of the C clusters, and the inverse (3C, 3C) of the Galerkin matrix P^T H P
-    (set per Hessian with :meth:`set_inverse`)."""
-
-    def __init__(self, labels: np.ndarray):
-        labels = np.asarray(labels, np.int64)
-        self.C = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
-        if self.C < 1:
-            raise PicaError("two-level preconditioner: no free vertex to cluster")
-        real = runtime.real()
-        self.np_real = runtime.ensure().numpy_dtype
-        members = np.flatnonzero(labels >= 0)
-        members = members[np.argsort(labels[members], kind="stable")]
-        start = np.concatenate([[0], np.cumsum(np.bincount(labels[labels >= 0], minlength=self.C))])
-        self.cl = ti.ndarray(ti.i32, shape=len(labels))
-        self.cl.from_numpy(labels.astype(np.int32))
-        self.cstart = ti.ndarray(ti.i32, shape=self.C + 1)
-        self.cstart.from_numpy(start.astype(np.int32))
-        self.cmem = ti.ndarray(ti.i32, shape=len(members))
-        self.cmem.from_numpy(members.astype(np.int32))
-        self.Ainv = ti.ndarray(real, shape=(3 * self.C, 3 * self.C))
-        self.rc = ti.ndarray(real, shape=3 * self.C)
-        self.yc = ti.ndarray(real, shape=3 * self.C)
-
-    def set_inverse(self, Ainv: np.ndarray) -> None:
-        """The inverse (3C, 3C) of this Hessian's Galerkin matrix."""
-        self.Ainv.from_numpy(np.ascontiguousarray(Ainv, dtype=self.np_real))
 
 
 class GalerkinBand:
@@ -967,6 +954,9 @@ class GalerkinBand:
         self.cl = nd(ti.i32, labels.astype(np.int32))
         self.rhs = ti.ndarray(ti.f64, shape=self.n)
         self.sol = ti.ndarray(ti.f64, shape=self.n)
+        #: whether the band holds a Cholesky factor: of the matrix the last
+        #: :meth:`ClothKernels.coarse_factor` or :meth:`ClothKernels.coarse_direction` assembled
+        self.factored = False
 
 
 class ClothKernels:
@@ -1160,11 +1150,11 @@ class ClothKernels:
         self.apply_hessian(self.p, self.Ap)
         return self.Ap.to_numpy().astype(np.float64)
 
-    def pcg(self, max_iter: int, rel_tol: float, coarse: "CoarseSpace | None" = None) -> int:
+    def pcg(self, max_iter: int, rel_tol: float, coarse: "GalerkinBand | None" = None) -> int:
         """Solve H dx = -grad (both at the current x, after the gradient and Hessian kernels)
         by preconditioned CG; the result stays in ``self.dx``. The preconditioner is block
-        Jacobi, plus the cluster-space solve of ``coarse`` (its inverse set for this Hessian)
-        when given. Block Jacobi on a fused garment (``self.fused``) is one serial launch,
+        Jacobi, plus the cluster-space solve of ``coarse`` (factored for this Hessian by
+        :meth:`coarse_factor`) when given. Block Jacobi on a fused garment (``self.fused``) is one serial launch,
         otherwise launches of CG_BLOCK iterations. Returns the number of iterations used."""
         red = self.k["red"]
         if coarse is None and self.fused:
@@ -1174,8 +1164,10 @@ class ClothKernels:
             self.k["pcg_start"](self.N, self.grad, self.Pinv, self.r, self.z, self.p, self.dx)
         else:
             c = coarse
+            if not c.factored:
+                raise PicaError("pcg: the coarse space holds no factor of this Hessian (call coarse_factor first)")
             self.k["pcg2_start"](self.N, c.C, self.grad, self.Pinv, self.r, self.z, self.p, self.dx, c.cl, c.cstart,
-                                 c.cmem, c.Ainv, c.rc, c.yc)
+                                 c.cmem, c.cpos, c.band, c.bw, c.rhs, c.sol)
         rz, rr0 = float(red[1][None]), float(red[2][None])
         if rr0 == 0.0:
             return 0
@@ -1190,7 +1182,7 @@ class ClothKernels:
                 self.k["pcg2_block"](self.NS, self.H, self.N, c.C, rel_tol * rel_tol, self.spr, self.Hs, self.hin,
                                      self.hg, self.hc, self.pinned, self.vptr, self.vslot, self.slot_v, self.D,
                                      self.Pinv, self.p, self.Ap, self.dx, self.r, self.z, self.cg, c.cl, c.cstart,
-                                     c.cmem, c.Ainv, c.rc, c.yc)
+                                     c.cmem, c.cpos, c.band, c.bw, c.rhs, c.sol)
             done += CG_BLOCK
             if self.cg[2] != 0.0:
                 break
@@ -1222,6 +1214,16 @@ class ClothKernels:
         cg = self.cg.to_numpy()
         return int(cg[3]), float(cg[2]), float(cg[4])
 
+    def coarse_factor(self, band: GalerkinBand) -> bool:
+        """Assemble ``band``'s Galerkin matrix of the current Hessian (after :meth:`update_hessian`)
+        and factor it in place, in one launch, for :meth:`pcg`'s two-level preconditioner.
+        Returns whether it was positive definite (else the band must not be used)."""
+        b = band
+        self.k["coarse_factor"](b.ms, b.mh, b.mf, b.spr_sel, b.hin_sel, b.free_sel, self.Hs, self.hg, self.hc, self.D,
+                                b.values, b.slots, b.rptr, b.ridx, b.rsign, b.band, b.n, b.bw)
+        b.factored = float(self.k["red"][1][None]) == 1.0
+        return b.factored
+
     def coarse_direction(self, band: GalerkinBand) -> tuple[bool, float, float]:
         """The Galerkin Newton direction over ``band``'s clusters at the current x, in one
         launch (gradient, Hessian, banded coarse matrix, its Cholesky solve, the energy at x);
@@ -1236,7 +1238,8 @@ class ClothKernels:
                                    b.free_sel, b.values, b.slots, b.rptr, b.ridx, b.rsign, b.band, b.C, b.bw, b.cpos,
                                    b.cstart, b.cmem, b.cl, b.rhs, b.sol)
         red = self.k["red"]
-        return float(red[1][None]) == 1.0, float(red[0][None]), float(self._terms().sum())
+        b.factored = float(red[1][None]) == 1.0
+        return b.factored, float(red[0][None]), float(self._terms().sum())
 
     def trial_energy(self, alpha: float) -> float:
         """x = x0 + alpha dx (:meth:`trial`), then the total potential there in J, in one launch."""

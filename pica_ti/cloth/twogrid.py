@@ -154,8 +154,8 @@ class GalerkinPlan:
             Ab = (S @ csr).tocsr()
             Ab.sum_duplicates()
             Ab.sort_indices()
-            self._band = GalerkinBand(self.labels, self.spr, self.hin, self.free, self.n_values, Ab.indptr,
-                                      Ab.indices, Ab.data, bw, pos)
+            self._band = GalerkinBand(self.labels, (len(self.spr), len(self.hin), len(self.free)), self._spr,
+                                      self._hin, self._free, self._out, Ab.indptr, Ab.indices, Ab.data, bw, pos)
         return self._band
 
 
@@ -178,6 +178,12 @@ def galerkin_plan(K, model, labels: np.ndarray, C: int) -> GalerkinPlan:
     return cached[2]
 
 
+def _band_of(K, model, labels: np.ndarray):
+    """The banded plan of the clustering ``labels`` on K (None where no vertex is free)."""
+    C = int(labels.max()) + 1
+    return galerkin_plan(K, model, labels, C).band() if C >= 1 else None
+
+
 def two_level_preconditioner(K, model, labels: np.ndarray):
     """The cluster space of ``labels`` (N,) with the Galerkin matrix P^T H P of K's current
     Hessian (after ``K.update_hessian()``) assembled into its band and factored, in one launch
@@ -191,11 +197,8 @@ def two_level_preconditioner(K, model, labels: np.ndarray):
     sagging) are what PCG converges on last. Piecewise-constant cluster translations hold
     those modes; adding their exact Galerkin solve to the Jacobi preconditioner (additively,
     so it stays symmetric positive definite) leaves CG the modes between the two."""
-    C = int(labels.max()) + 1
-    if C < 1:
-        return None
-    band = galerkin_plan(K, model, labels, C).band()
-    return band if K.coarse_factor(band) else None
+    band = _band_of(K, model, labels)
+    return band if band is not None and K.coarse_factor(band) else None
 
 
 def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarray,
@@ -209,10 +212,9 @@ def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.nd
 
 def _coarse_steps(K, model, x: np.ndarray, labels: np.ndarray, iterations: int) -> np.ndarray:
     """coarse_correction on the inputs K already holds."""
-    C = int(labels.max()) + 1
-    if C < 1:
+    band = _band_of(K, model, labels)
+    if band is None:
         return x
-    band = galerkin_plan(K, model, labels, C).band()
     K.set_x(x)
     held = K.as_held(x)
     _coarse_on_device(K, band, iterations)
@@ -286,10 +288,9 @@ def two_grid_cycle(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarr
     Each coarse step assembles and factors its own Hessian: reusing the first step's factor
     was faster but less accurate (NOTES.md, "Reusing the first coarse step's Cholesky factor")."""
     K.set_inputs(inputs)  # once: every stage below evaluates the same energy
-    C = int(labels.max()) + 1
-    if C < 1:
-        return x if not smooth else _smooth_steps(K, x, smooth * sweeps)
-    band = galerkin_plan(K, model, labels, C).band()
+    band = _band_of(K, model, labels)
+    if band is None:  # every vertex pinned: no stage moves anything
+        return x
     # the stages hand the point over in the kernels' buffers, and each the energy there
     K.set_x(x)
     held = K.as_held(x)

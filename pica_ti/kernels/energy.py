@@ -445,15 +445,6 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                 s -= band[k * w + k - i] * sol[k]
             sol[i] = s / band[i * w]
 
-    @ti.func
-    def band_cholesky_solve_f(n, b, band: ti.template(), rhs: ti.template(), sol: ti.template()):
-        """``band_factor_f`` then ``band_solve_f``; returns 0 (sol unset) where A is not
-        positive definite, else 1."""
-        ok = band_factor_f(n, b, band)
-        if ok == 1:
-            band_solve_f(n, b, band, rhs, sol)
-        return ok
-
     @ti.kernel
     def coarse_factor(ms: ti.i32, mh: ti.i32, mf: ti.i32, spr_sel: If, hin_sel: If, free_sel: If, Hs: Mf, hg: Vf,
                       hc: Sf, D: Mf, values: Sf, slots: ti.i32, rptr: If, ridx: If, rsign: Sf, band: Df, n3: ti.i32,
@@ -493,9 +484,10 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                     g += ti.cast(grad[cmem[k]], ti.f64)
                 for d in ti.static(range(3)):
                     rhs[3 * cpos[c] + d] = -g[d]
-            ok = band_cholesky_solve_f(3 * nc, bw, band, rhs, sol)
+            ok = band_factor_f(3 * nc, bw, band)
             slope = ti.cast(0.0, ti.f64)
             if ok == 1:
+                band_solve_f(3 * nc, bw, band, rhs, sol)
                 for i in range(3 * nc):
                     slope -= rhs[i] * sol[i]
             red[0][None] = slope
@@ -880,10 +872,11 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
             clam[v] = src[v, 19]
 
     kernels = dict(load_inputs=load_inputs, assemble=assemble, energy=energy, gradient=gradient, hessian=hessian,
-                jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
-                coarse_direction=coarse_direction, coarse_factor=coarse_factor, matvec=matvec_k, pcg_start=pcg_start, pcg_block=pcg_block,
-                pcg_fused=pcg_fused, newton_fused=newton_fused, trial_energy=trial_energy, pcg2_start=pcg2_start,
-                pcg2_block=pcg2_block, trial=trial, copy=copy, pin=pin, dir_stats=dir_stats)
+                   jacobi_dir=jacobi_dir, jacobi_direction=jacobi_direction, galerkin_values=galerkin_values,
+                   coarse_direction=coarse_direction, coarse_factor=coarse_factor, matvec=matvec_k,
+                   pcg_start=pcg_start, pcg_block=pcg_block, pcg_fused=pcg_fused, newton_fused=newton_fused,
+                   trial_energy=trial_energy, pcg2_start=pcg2_start, pcg2_block=pcg2_block, trial=trial, copy=copy,
+                   pin=pin, dir_stats=dir_stats)
     # each kernel through a compiled graph (the same code, about a third of the call
     # overhead), but ``assemble``, which fills a sparse matrix builder, and ``load_inputs``,
     # which reads a numpy array in place: a graph takes only Taichi ndarrays and scalars
@@ -910,13 +903,15 @@ class GalerkinBand:
     renumbered (``cpos[c]``: cluster c's position; a bandwidth-reducing order such as reverse
     Cuthill-McKee keeps ``bw``, the half-bandwidth in coarse unknowns, small). Its band
     entries are sums of element values: ``rptr``/``ridx``/``rsign`` (CSR over the band slots
-    i * (bw + 1) + i - j) of the values ``galerkin_values`` writes for the springs
-    ``spr_sel``, hinges ``hin_sel`` and vertices ``free_sel``, each off-diagonal pair already
-    averaged with its transpose. ``cstart``/``cmem``: the member lists of the clusters;
+    i * (bw + 1) + i - j) of the values ``galerkin_values`` writes into ``values`` for the
+    ``ms`` springs ``spr_sel``, ``mh`` hinges ``hin_sel`` and ``mf`` vertices ``free_sel``
+    (Taichi ndarrays the plan holds), each off-diagonal pair already averaged with its
+    transpose. ``cstart``/``cmem``: the member lists of the clusters;
     ``labels`` (N,): each vertex's cluster, -1 for pinned. Built by
     :meth:`pica_ti.cloth.twogrid.GalerkinPlan.band`."""
 
-    def __init__(self, labels, spr_sel, hin_sel, free_sel, n_values: int, rptr, ridx, rsign, bw: int, cpos):
+    def __init__(self, labels, counts: tuple[int, int, int], spr_sel, hin_sel, free_sel, values, rptr, ridx, rsign,
+                 bw: int, cpos):
         real = runtime.real()
         np_real = runtime.ensure().numpy_dtype
         labels = np.asarray(labels, np.int64)
@@ -936,11 +931,8 @@ class GalerkinBand:
                 out.from_numpy(a)
             return out
 
-        self.ms, self.mh, self.mf = len(spr_sel), len(hin_sel), len(free_sel)
-        self.spr_sel = nd(ti.i32, np.asarray(spr_sel, np.int32))
-        self.hin_sel = nd(ti.i32, np.asarray(hin_sel, np.int32))
-        self.free_sel = nd(ti.i32, np.asarray(free_sel, np.int32))
-        self.values = ti.ndarray(real, shape=max(int(n_values), 1))
+        self.ms, self.mh, self.mf = (int(c) for c in counts)
+        self.spr_sel, self.hin_sel, self.free_sel, self.values = spr_sel, hin_sel, free_sel, values
         self.rptr = nd(ti.i32, np.asarray(rptr, np.int32))
         self.ridx = nd(ti.i32, np.asarray(ridx, np.int32))
         self.rsign = nd(real, np.asarray(rsign, np_real))
@@ -1154,8 +1146,8 @@ class ClothKernels:
         """Solve H dx = -grad (both at the current x, after the gradient and Hessian kernels)
         by preconditioned CG; the result stays in ``self.dx``. The preconditioner is block
         Jacobi, plus the cluster-space solve of ``coarse`` (factored for this Hessian by
-        :meth:`coarse_factor`) when given. Block Jacobi on a fused garment (``self.fused``) is one serial launch,
-        otherwise launches of CG_BLOCK iterations. Returns the number of iterations used."""
+        :meth:`coarse_factor`) when given. Block Jacobi on a fused garment (``self.fused``) is
+        one serial launch, otherwise launches of CG_BLOCK iterations. Returns the number of iterations used."""
         red = self.k["red"]
         if coarse is None and self.fused:
             self._pcg_fused(max_iter, rel_tol, self.x)  # x0 := x is then a copy onto itself

@@ -5,6 +5,7 @@ the next state.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -47,6 +48,28 @@ def dihedral_angles(x: np.ndarray, hinges: np.ndarray) -> np.ndarray:
     n2 /= np.linalg.norm(n2, axis=1, keepdims=True)
     e = e / np.linalg.norm(e, axis=1, keepdims=True)
     return np.arctan2(np.einsum("ij,ij->i", np.cross(n1, n2), e), np.einsum("ij,ij->i", n1, n2))
+
+
+def _rest_arrays(rest: np.ndarray, faces: np.ndarray, edges: np.ndarray, hinges: np.ndarray) -> dict:
+    """The rest-dependent fields of :class:`ClothModel` (the material mapping of its docstring)."""
+    n = len(rest)
+    area = mesh_ops.face_areas(rest, faces)
+    rl = np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1)
+    # sum of adjacent face areas per undirected edge
+    fe = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], -1).reshape(-1, 2), axis=1)
+    idx = np.searchsorted(edges[:, 0] * n + edges[:, 1], fe[:, 0] * n + fe[:, 1])
+    edge_area = np.bincount(idx, weights=np.repeat(area, 3), minlength=len(edges))
+    # the two faces of each hinge: (a,b,c) and (b,a,d)
+    a, b, c, d = (rest[hinges[:, k]] for k in range(4))
+    A1 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    A2 = 0.5 * np.linalg.norm(np.cross(a - b, d - b), axis=1)
+    sl = np.linalg.norm(c - d, axis=1)
+    he = np.linalg.norm(b - a, axis=1)
+    m = np.zeros(n)
+    np.add.at(m, faces.ravel(), np.repeat(area / 3.0, 3))
+    return dict(rest=rest, rest_lengths=rl, k_edge=edge_area / rl ** 2, shear_lengths=sl,
+                k_shear=(A1 + A2) / (2 * sl ** 2), rest_angles=dihedral_angles(rest, hinges),
+                k_hinge=3 * he ** 2 / (A1 + A2), mass_unit=m)
 
 
 @dataclass
@@ -122,31 +145,25 @@ class ClothModel:
         rest = np.asarray(rest, np.float64)
         faces = np.asarray(faces, np.int64)
         n = len(rest)
-        area = mesh_ops.face_areas(rest, faces)
         edges = mesh_ops.unique_edges(faces)
-        rl = np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1)
-        # sum of adjacent face areas per undirected edge
-        fe = np.sort(np.stack([faces, np.roll(faces, -1, axis=1)], -1).reshape(-1, 2), axis=1)
-        idx = np.searchsorted(edges[:, 0] * n + edges[:, 1], fe[:, 0] * n + fe[:, 1])
-        edge_area = np.bincount(idx, weights=np.repeat(area, 3), minlength=len(edges))
         hinges = hinges_of(faces)
-        # the two faces of each hinge: (a,b,c) and (b,a,d)
-        a, b, c, d = (rest[hinges[:, k]] for k in range(4))
-        A1 = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-        A2 = 0.5 * np.linalg.norm(np.cross(a - b, d - b), axis=1)
-        shear = hinges[:, 2:4].copy()
-        sl = np.linalg.norm(c - d, axis=1)
-        he = np.linalg.norm(b - a, axis=1)
-        m = np.zeros(n)
-        np.add.at(m, faces.ravel(), np.repeat(area / 3.0, 3))
         pinned = np.zeros(n, bool)
         pinned[np.asarray(pinned_idx, np.int64)] = True
         if skin_weights is None:
             skin_weights = np.zeros((n, 1), np.float32)
-        return ClothModel(name, rest, faces, edges, rl, edge_area / rl ** 2, shear, sl,
-                          (A1 + A2) / (2 * sl ** 2), hinges, dihedral_angles(rest, hinges),
-                          3 * he ** 2 / (A1 + A2), m, pinned, np.asarray(skin_weights, np.float64),
-                          material or Material())
+        return ClothModel(name=name, faces=faces, edges=edges, shear=hinges[:, 2:4].copy(), hinges=hinges,
+                          pinned=pinned, skin_weights=np.asarray(skin_weights, np.float64),
+                          material=material or Material(), **_rest_arrays(rest, faces, edges, hinges))
+
+    def with_rest(self, rest: np.ndarray) -> "ClothModel":
+        """A copy at another rest shape (N,3) m: the same topology, pins, weights and material,
+        with every rest-dependent array (lengths, angles, unit coefficients, masses) recomputed
+        as :meth:`from_mesh` computes them. A waistband's shortened rest lengths
+        (:meth:`from_garment`) are not carried over."""
+        rest = np.asarray(rest, np.float64)
+        if rest.shape != self.rest.shape:
+            raise PicaError(f"{self.name}: rest shape {rest.shape} does not match the model's {self.rest.shape}")
+        return dataclasses.replace(self, **_rest_arrays(rest, self.faces, self.edges, self.hinges))
 
     @property
     def num_vertices(self) -> int:

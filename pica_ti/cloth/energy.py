@@ -93,8 +93,11 @@ def _dihedral(x, hinges):
     return torch.atan2((torch.cross(n1, n2, dim=-1) * e).sum(-1), (n1 * n2).sum(-1))
 
 
-def _huber(s, eps_u):
-    return torch.where(s < eps_u, s * s / (2 * eps_u), s - eps_u / 2)
+def _huber_sq(s2, eps_u):
+    """IPC's C1 Huber f0 of s = sqrt(s2), from the squared norm: the same function, but with finite
+    first and second derivatives at s = 0 (torch's norm has none there, and a cloth vertex that
+    does not slip would poison a gradient of the force with NaN)."""
+    return torch.where(s2 < eps_u * eps_u, s2 / (2 * eps_u), torch.sqrt(torch.clamp(s2, min=eps_u * eps_u)) - eps_u / 2)
 
 
 def energy_terms_torch(model, x: torch.Tensor, inputs: StepInputs, params: torch.Tensor) -> torch.Tensor:
@@ -132,8 +135,7 @@ def energy_terms_torch(model, x: torch.Tensor, inputs: StepInputs, params: torch
     collision = inputs.kappa * (act * torch.clamp(inputs.eps - gap, min=0) ** 3).sum()
     slip = (x - xt) - T(c.motion)
     slip_t = slip - (slip * n).sum(-1, keepdim=True) * n
-    st = slip_t.norm(dim=-1)
-    friction = inputs.friction * (act * T(c.lam) * _huber(st, inputs.eps_u)).sum()
+    friction = inputs.friction * (act * T(c.lam) * _huber_sq((slip_t * slip_t).sum(-1), inputs.eps_u)).sum()
     return torch.stack([inertia, gravity, stretch, shear, bending, damping, collision, friction])
 
 

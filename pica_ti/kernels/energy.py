@@ -824,8 +824,11 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
     @ti.kernel
     def assemble(A: ti.types.sparse_matrix_builder(), ns: ti.i32, nh: ti.i32, n: ti.i32, spr: I2, Hs: Mf,
                  hin: I4, hg: Vf, hc: Sf, pinned: If, D: Mf):
-        """Triplets of the PSD Hessian on the free DOFs (identity rows for pinned ones)."""
-        ti.loop_config(serialize=serial)
+        """Triplets of the PSD Hessian on the free DOFs (identity rows for pinned ones). Serial
+        whatever the build: the builder sums duplicate entries in the order the triplets
+        arrive, and parallel loops would make that order, and so the factor's rounding, vary
+        from run to run (a fit through the factor would then not resume bit-for-bit)."""
+        ti.loop_config(serialize=True)
         for e in range(ns):
             i, j = spr[e][0], spr[e][1]
             wi = 1.0 - pinned[i]
@@ -837,7 +840,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                     A[3 * j + r, 3 * j + c] += wj * H[r, c]
                     A[3 * i + r, 3 * j + c] += -wi * wj * H[r, c]
                     A[3 * j + r, 3 * i + c] += -wi * wj * H[r, c]
-        ti.loop_config(serialize=serial)
+        ti.loop_config(serialize=True)
         for h in range(nh):
             ids = hin[h]
             for a in ti.static(range(4)):
@@ -848,7 +851,7 @@ def _build(real, serial: bool):  # noqa: C901 - one closure holding the kernels 
                     for r in ti.static(range(3)):
                         for c in ti.static(range(3)):
                             A[3 * ids[a] + r, 3 * ids[b] + c] += w * ga[r] * gb[c]
-        ti.loop_config(serialize=serial)
+        ti.loop_config(serialize=True)
         for v in range(n):
             p = ti.cast(pinned[v], real)
             for r in ti.static(range(3)):
@@ -1243,6 +1246,16 @@ class ClothKernels:
     def direct(self) -> int:
         """Solve H dx = -grad by sparse Cholesky (Taichi's Eigen LLT); the pattern is analysed
         once per garment. Returns 1 (one 'iteration'), or 0 if the factorisation failed."""
+        self.factor_hessian()
+        dx = self.solve_factored(-self.grad.to_numpy().astype(np.float64))
+        if not np.isfinite(dx).all():
+            return 0
+        self.dx.from_numpy(dx.astype(self.np_real))
+        return 1
+
+    def factor_hessian(self) -> None:
+        """Assemble the PSD Hessian of the last :meth:`update_hessian` on the free DOFs (identity
+        rows for pinned ones) and factor it by sparse Cholesky, for :meth:`solve_factored`."""
         n3 = 3 * self.N
         if getattr(self, "_builder", None) is None:
             cap = 36 * self.NS + 144 * self.H + 9 * self.N + 16
@@ -1256,12 +1269,12 @@ class ClothKernels:
             self._solver = ti.linalg.SparseSolver(solver_type="LLT", dtype=runtime.real())
             self._solver.analyze_pattern(A)
         self._solver.factorize(A)
-        self._rhs.from_numpy(-self.grad.to_numpy().reshape(-1))
-        dx = self._solver.solve(self._rhs).to_numpy().reshape(self.N, 3)
-        if not np.isfinite(dx).all():
-            return 0
-        self.dx.from_numpy(dx.astype(self.np_real))
-        return 1
+
+    def solve_factored(self, rhs: np.ndarray) -> np.ndarray:
+        """H^-1 rhs (N,3) with the factor of the last :meth:`factor_hessian` (non-finite where
+        the factorisation failed); pinned rows return rhs's own (identity rows)."""
+        self._rhs.from_numpy(np.ascontiguousarray(np.asarray(rhs, np.float64).reshape(-1), self.np_real))
+        return self._solver.solve(self._rhs).to_numpy().reshape(self.N, 3).astype(np.float64)
 
     def save_x0(self) -> None:
         self.k["copy"](self.N, self.x, self.x0)

@@ -77,7 +77,8 @@ def test_render_with_a_malformed_parts_file_names_it(sim_dir, tmp_path):
 
 
 @pytest.mark.parametrize("flag,value", [("--minutes", "nan"), ("--minutes", "-1"), ("--px-per-gaussian", "-1"),
-                                        ("--px-per-gaussian", "nan"), ("--lambda-lpips", "inf")])
+                                        ("--px-per-gaussian", "nan"), ("--lambda-lpips", "inf"),
+                                        ("--physics", "-1"), ("--physics", "nan")])
 def test_fit_refuses_bad_numbers_and_leaves_no_folder(flag, value, tmp_path, tiny_subject):
     out = tmp_path / "fit"
     refused(tool("fit", tiny_subject, "--out", out, flag, value), flag)

@@ -77,6 +77,36 @@ def test_resume_after_an_interrupt_continues_exactly(subject, tmp_path):
         assert torch.equal(sa[k], sb[k]), k
 
 
+def test_the_physics_term_resumes_exactly_and_fits_the_material_jointly(subject, tmp_path):
+    """With lambda_phys (pica_ti/avatar/physics_term.py, material fitted jointly) an interrupted
+    and resumed run ends bit-for-bit where an uninterrupted one does, the ratios included; the
+    ratios moved from the start material; a checkpoint made without the term refuses to resume
+    with it."""
+    from pica_ti.cloth.material import Material
+    from pica_ti.errors import PicaError
+
+    torch.set_num_threads(1)
+    cfg = FitConfig(iters=8, minutes=1e4, checkpoint_s=1e9, lambda_phys=30.0)
+    a, log_a = fit(subject, tmp_path / "a", cfg, progress=False)
+
+    def stop(it):
+        if it == 4:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(subject, tmp_path / "b", cfg, progress=False, on_step=stop)
+    b, log_b = fit(subject, tmp_path / "b", cfg, progress=False, resume=True)
+    sa, sb = a.state_dict(), b.state_dict()
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    assert log_a["physics"] == log_b["physics"]
+    fitted, start = log_a["physics"]["material"], Material()
+    assert fitted["density"] == start.density
+    assert all(fitted[k] != getattr(start, k) for k in ("stretch", "shear", "bending"))
+    with pytest.raises(PicaError, match="physics term"):
+        fit(subject, tmp_path / "b", FitConfig(iters=9, minutes=1e4, checkpoint_s=1e9), progress=False, resume=True)
+
+
 @pytest.mark.f64  # parity with the dense reference: in float32 the splatter's alpha cut-offs (1/255, the
 # transmittance floor) flip against float64's on a few pixels (alpha 6.2e-3 apart; label 8e-7)
 def test_label_rendering_matches_the_dense_reference(fitted, subject):

@@ -57,6 +57,12 @@ def main(argv=None) -> int:
                     "fit (default 3)")
     ap.add_argument("--material-frames", type=int, default=8, help="frames of the material fit, the last of the "
                     "training motion (default 8: each iteration simulates every step of them)")
+    ap.add_argument("--physics", type=float, default=0.0, metavar="WEIGHT",
+                    help="the fit's physics term weight (tools/fit.py --physics; default 0, off)")
+    ap.add_argument("--physics-material", choices=("joint", "fixed"), default="joint",
+                    help="with --physics: fit the material with the avatar (joint) or hold the default's (fixed)")
+    ap.add_argument("--fit-set", action="append", default=[], metavar="NAME=VALUE",
+                    help="a FitConfig override passed to tools/fit.py --set (repeatable)")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
 
@@ -78,6 +84,8 @@ def main(argv=None) -> int:
           "--test-motion", args.test_motion, "--out", subject] + (["--resume"] if subject.exists() else []) + q),
         ("fit the avatar", fit / "avatar.pt", "fit",
          [subject, "--out", fit, "--minutes", args.minutes] + (["--iters", args.iters] if args.iters else [])
+         + (["--physics", args.physics, "--physics-material", args.physics_material] if args.physics else [])
+         + [a for kv in args.fit_set for a in ("--set", kv)]
          + (["--resume"] if (fit / "checkpoint.pt").is_file() else []) + q),
         ("fit the material (Eq. 18)", fit / "material.json", "fit_material",
          ([fit, "--objective", "rollout", "--evals", args.material_evals] if args.material_objective == "rollout" else

@@ -86,6 +86,12 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override a FitConfig number (loss weight, learning rate, ...; see pica_ti/avatar/fit.py), "
                          "e.g. --set lambda_mask=0.2; repeatable")
+    ap.add_argument("--physics", type=float, default=0.0, metavar="WEIGHT",
+                    help="weight of the physics term (lambda_phys: the clothing's linearised one-step error, m^2; "
+                         "pica_ti/avatar/physics_term.py); default 0, off")
+    ap.add_argument("--physics-material", choices=("joint", "fixed"), default="joint",
+                    help="with --physics: fit the stiffness/density ratios with the avatar (joint, default) or hold "
+                         "the default material's (fixed)")
     ap.add_argument("--body-topology", help="Anny mesh for the body layer instead of subject.json's "
                     "(notoes_collapse3pc, notoes_collapse5pc, notoes_collapse10pc, notoes, anny)")
     ap.add_argument("--px-per-gaussian", type=float, default=3.0, help="face area in px^2 per Gaussian (default 3)")
@@ -115,6 +121,8 @@ def main(argv=None) -> int:
             raise PicaError(f"--px-per-gaussian: expected a positive area in pixels^2, got {args.px_per_gaussian}")
         if not math.isfinite(args.lambda_lpips) or args.lambda_lpips < 0:
             raise PicaError(f"--lambda-lpips: expected a finite weight >= 0, got {args.lambda_lpips}")
+        if not math.isfinite(args.physics) or args.physics < 0:
+            raise PicaError(f"--physics: expected a finite weight >= 0, got {args.physics}")
         if args.garment_mesh and args.garment_template:
             raise PicaError("--garment-mesh and --garment-template: give one clothing template, not both")
         if args.garment_params and not args.garment_template:
@@ -127,7 +135,8 @@ def main(argv=None) -> int:
                         lambda_lpips=args.lambda_lpips if args.lpips_model else 0.0,
                         body_topology=args.body_topology, garment_mesh=args.garment_mesh,
                         garment_template=args.garment_template, garment_params=gparams, fit_shape=not args.no_shape,
-                        correct_bones=args.correct_bones)
+                        correct_bones=args.correct_bones, lambda_phys=args.physics,
+                        physics_material=args.physics_material)
         set_config(cfg, args.set)
         if args.eval_only:
             if not (out / "checkpoint.pt").is_file():
@@ -183,6 +192,7 @@ def main(argv=None) -> int:
             "machine": {"cpus": os.cpu_count(), "threads": args.threads, "platform": platform.platform(),
                         "loadavg_start": [round(x, 2) for x in load0], "loadavg_end": [round(x, 2) for x in load1]},
             "config": {k: v for k, v in vars(cfg).items()},
+            "physics": log.get("physics"),
             "history": log["history"],
         }
         write_outputs(av, subject, out, metrics)

@@ -45,6 +45,13 @@ class FitConfig:
     lambda_collision: float = 1e4
     lambda_dist: float = 10.0
     lambda_edge: float = 0.0        # the clothing's edge lengths against its rest shape (losses.edge_length_loss)
+    lambda_phys: float = 0.0        # the clothing's step residual, m^2 (pica_ti.avatar.physics_term; 0: off)
+    physics_material: str = "joint"  # with lambda_phys: "joint" fits the stiffness/density ratios too, "fixed" holds
+                                    # the default material's
+    lr_material: float = 1e-2       # the physics term's log ratios
+    physics_every: int = 1          # the physics term on every k-th step only (it costs about a render)
+    physics_after: float = 0.0      # fraction of the budget before the physics term starts (the clothing is
+                                    # first aligned to the images)
     lambda_pose: float = 1e-2       # prior pulling the pose corrections towards the estimate
     lambda_pose_smooth: float = 10.0  # temporal smoothness of the corrections (a tracker's error is smooth)
     lambda_shape: float = 1e-4      # prior on the phenotype correction, per (delta / shape_prior_std)^2
@@ -95,11 +102,12 @@ def _groups(av: Avatar, c: FitConfig) -> list[dict]:
     ]
 
 
-def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpips_net=None) -> dict:
+def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpips_net=None, physics=None) -> dict:
     """All loss terms (weighted, scalar tensors) for frame t seen from view index v, plus
     'total'. Keys: mse, ssim, mask, opac, lap, normal, collision, dist, edge, pose, pose_smooth;
     seg when the subject has clothing labels; shape when the avatar corrects its shape; lpips
-    when ``lpips_net`` (a :func:`pica_ti.avatar.losses.load_perceptual` module) is given."""
+    when ``lpips_net`` (a :func:`pica_ti.avatar.losses.load_perceptual` module) is given; phys
+    when ``physics`` (a :class:`pica_ti.avatar.physics_term.ClothPhysicsTerm`) is given."""
     geo = av.geometry(t)
     cam = subject.cameras[v]
     out = av.render(t, cam, background=target_background(subject), posed=(geo["body"], geo["cloth"]))
@@ -132,6 +140,8 @@ def step_losses(av: Avatar, subject: Subject, t: int, v: int, c: FitConfig, lpip
         L["shape"] = c.lambda_shape * ((av.shape_delta / c.shape_prior_std) ** 2).mean()
     if lpips_net is not None:
         L["lpips"] = c.lambda_lpips * perceptual(lpips_net, img, gt)
+    if physics is not None:
+        L["phys"] = c.lambda_phys * physics.loss(av, t)
     L["total"] = sum(L.values())
     return L
 
@@ -204,7 +214,11 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
     lpips_net = load_perceptual(cfg.lpips_model) if cfg.lpips_model and cfg.lambda_lpips > 0 else None
     torch.manual_seed(cfg.seed)
     av = start_avatar(subject, cfg, train)
-    opt = torch.optim.Adam(_groups(av, cfg), eps=1e-15)
+    physics = physics_term(av, subject, cfg)
+    groups = _groups(av, cfg)
+    if physics is not None and cfg.physics_material == "joint":
+        groups.append({"params": [physics.theta], "lr": cfg.lr_material, "name": "material"})
+    opt = torch.optim.Adam(groups, eps=1e-15)
     base_lr = [g["lr"] for g in opt.param_groups]  # before a checkpoint's decayed rates are loaded
     rng = np.random.default_rng(cfg.seed)
     it, elapsed, history = 0, 0.0, []
@@ -215,8 +229,13 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
         ck = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         if ck.get("subject") != _subject_key(subject) or ck["avatar"]["k_body"].shape != av.k_body.shape:
             raise PicaError(f"{ckpt_path}: was made for another subject or avatar layout; choose another --out")
+        if (ck.get("physics") is None) != (physics is None):
+            raise PicaError(f"{ckpt_path}: was made {'with' if physics is None else 'without'} the physics term "
+                            "(lambda_phys); resume with the same settings or choose another --out")
         av.load_state_dict(ck["state"])
         opt.load_state_dict(ck["optimizer"])
+        if physics is not None:
+            physics.restore(ck["physics"])
         it, elapsed, history = ck["iteration"], ck["train_seconds"], ck["history"]
         rng.bit_generator.state = ck["rng"]
         torch.set_rng_state(ck["torch_rng"])
@@ -231,7 +250,7 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
         _save(ckpt_path, {"subject": _subject_key(subject), "avatar": av.init_args(), "state": av.state_dict(),
                           "optimizer": opt.state_dict(), "iteration": it, "train_seconds": elapsed,
                           "history": history, "rng": rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
-                          "fit": asdict(cfg)})
+                          "fit": asdict(cfg), "physics": None if physics is None else physics.state()})
 
     def done():
         return elapsed >= budget or (cfg.iters is not None and it >= cfg.iters)
@@ -253,10 +272,14 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
                         g["lr"] = 0.0
                 t = int(rng.integers(subject.frames))
                 v = int(train[rng.integers(len(train))])
-                L = step_losses(av, subject, t, v, cfg, lpips_net)
+                L = step_losses(av, subject, t, v, cfg, lpips_net,
+                                physics if physics is not None and it % cfg.physics_every == 0
+                                and frac >= cfg.physics_after else None)
                 opt.zero_grad(set_to_none=True)
                 L["total"].backward()
                 opt.step()
+                if physics is not None:
+                    physics.clamp()
                 it += 1
                 dt = time.perf_counter() - t0
                 elapsed += dt
@@ -292,7 +315,27 @@ def fit(subject: Subject, out, cfg: FitConfig | None = None, resume: bool = Fals
     bar.close()
     save()
     return av, {"iterations": it, "iterations_this_run": it - start_it, "train_seconds": elapsed,
-                "history": history}
+                "history": history, "physics": None if physics is None else physics_report(physics)}
+
+
+def physics_term(av: Avatar, subject: Subject, cfg: FitConfig):
+    """The fit's :class:`pica_ti.avatar.physics_term.ClothPhysicsTerm`, or None when
+    ``cfg.lambda_phys`` is 0."""
+    if not cfg.lambda_phys:
+        return None
+    if not (math.isfinite(cfg.lambda_phys) and cfg.lambda_phys > 0):
+        raise PicaError(f"lambda_phys: expected a finite weight >= 0, got {cfg.lambda_phys}")
+    if not (isinstance(cfg.physics_every, int) and cfg.physics_every >= 1):
+        raise PicaError(f"physics_every: expected an integer >= 1, got {cfg.physics_every!r}")
+    from pica_ti.avatar.physics_term import ClothPhysicsTerm
+
+    return ClothPhysicsTerm(av, float(subject.meta.get("fps", 30.0)), cfg.physics_material)
+
+
+def physics_report(physics) -> dict:
+    """What the fit's physics term ends with: {'mode', 'material' (the physics.material()
+    fields), 'density_held'}."""
+    return {"mode": physics.mode, "material": asdict(physics.material()), "density_held": physics.start.density}
 
 
 @torch.no_grad()

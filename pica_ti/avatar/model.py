@@ -238,6 +238,16 @@ class Avatar(nn.Module):
         return {"body_c": b, "cloth_c": c, "body": linear_blend_skinning(b, self.body_weights, G)[0],
                 "cloth": linear_blend_skinning(c, self.cloth_weights(), G)[0]}
 
+    def clothing_on_held_body(self, t: int) -> torch.Tensor:
+        """Posed clothing (Nc,3) m of frame t as :meth:`geometry` gives it, but with the body's
+        pose and shape as constants: its gradient reaches only the clothing's own parameters
+        (rest offsets, deformation MLP, weights). The physics term's view, where the body is
+        the given boundary the cloth responds to, not something to move so the cloth looks
+        physical."""
+        c = self.cloth_rest_shape().detach() + self.cloth_offset
+        c = c + self.deform_cloth(c, t)
+        return linear_blend_skinning(c, self.cloth_weights(), self.transforms(t).detach()[None])[0]
+
     def posed(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Posed body (V,3) and clothing (Nc,3) vertices at frame t, m."""
         g = self.geometry(t)

@@ -16,6 +16,7 @@ from pica_ti.avatar.evaluate import masked_psnr, masked_ssim, oracle_geometry, p
 from pica_ti.avatar.run_dir import load_run
 from pica_ti.avatar.subject import load_subject
 from pica_ti.cloth.material import Material
+from pica_ti.errors import PicaError
 from pica_ti.mesh.query import TriangleMeshQuery
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -390,6 +391,48 @@ def test_fit_material_tool_on_the_true_trajectory_starts_at_the_truth(tiny_run, 
                            init=Material(stretch=250.0, shear=50.0, bending=1e-5))
     assert off["fit"]["objective"]["initial_rms_mm"] > 4 * f["objective"]["initial_rms_mm"], off["fit"]["objective"]
     assert run_obj.material_file == tiny_run / "material.json" and not run_obj.material_file.exists()
+
+
+def test_rollout_fit_on_the_true_trajectory_reproduces_the_truth(tiny_run, tmp_path):
+    """--objective rollout --trajectory truth: the true garment simulated from its true state
+    through the true body at the true (default) material is the subject's own motion (measured
+    0.000 mm RMS: the same stepper made it), so the fit stays there; from stiffnesses x5 off
+    the rollouts start millimetres away and the search moves them closer."""
+    from pica_ti.avatar.material_rollout import fit_run_material_rollout
+
+    out = tmp_path / "mat.json"
+    assert tool("fit_material")([str(tiny_run), "--objective", "rollout", "--trajectory", "truth", "--evals", "2",
+                                 "--out", str(out), "--quiet"]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["trajectory"] == "truth" and rep["objective"] == "rollout"
+    assert rep["fit"]["objective"]["initial_rms_mm"] < 0.05, rep["fit"]["objective"]
+    truth = Material()
+    assert all(abs(rep["material"][k] / getattr(truth, k) - 1) < 1e-9 for k in ("stretch", "shear", "bending"))
+    off = fit_run_material_rollout(load_run(tiny_run), source="truth", evals=8,
+                                   init=Material(stretch=250.0, shear=50.0, bending=1e-5))
+    o = off["fit"]["objective"]
+    assert o["initial_rms_mm"] > 0.1 and o["final_rms_mm"] < o["initial_rms_mm"], o
+    # multiple shooting (one step a window here): restarted from the truth, still the truth exactly
+    h1 = fit_run_material_rollout(load_run(tiny_run), source="truth", evals=2, horizon=1)
+    assert h1["fit"]["horizon"] == 1 and h1["fit"]["objective"]["initial_rms_mm"] < 0.05
+    with pytest.raises(PicaError, match="--horizon"):
+        fit_run_material_rollout(load_run(tiny_run), source="truth", evals=2, horizon=0)
+
+
+def test_multiple_shooting_stitches_windows_that_start_from_the_target():
+    """_shooting: frame 0 is the first window's own start, every later frame comes from the
+    window that predicts it, each window starting at a multiple of the horizon."""
+    from pica_ti.avatar.material_rollout import _shooting
+
+    calls = []
+
+    def window(mat, s, e):  # frame t of a window starting at s reads 100 s + t
+        calls.append((s, e))
+        return np.array([100.0 * s + t for t in range(s, e + 1)])[:, None, None]
+
+    x = _shooting(window, 8, 3)(None)
+    assert calls == [(0, 3), (3, 6), (6, 7)]
+    assert x[:, 0, 0].tolist() == [0, 1, 2, 3, 304, 305, 306, 607]
 
 
 def test_demo_runs_end_to_end_and_resumes_stage_by_stage(tmp_path, capsys):

@@ -25,7 +25,9 @@ the reconstruction of --first-frame through the avatar's fitted poses, against t
 reconstruction of every later frame (Nelder-Mead over the same three ratios, with the same
 prior, at most --evals rollouts; pica_ti.avatar.material_rollout). A noisy reconstruction
 biases the one-step fit towards soft materials, whose springs do not react to the noise; the
-demo uses the rollout objective for that reason (docs/avatar.md).
+demo uses the rollout objective for that reason (docs/avatar.md). With --trajectory truth the
+rollouts are the synthetic subject's true garment, simulated from its true state through the
+true body against its true motion: what the rollout objective recovers from perfect data.
 
 Writes RUN_DIR/material.json (or --out): the material tools/animate.py and tools/evaluate.py
 use, with the fit's report (curvature per ratio against the prior's, relative and posterior
@@ -54,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=8, help="Levenberg-Marquardt iterations at most (default 8)")
     ap.add_argument("--frames", type=int, help="use only N frames (default all the fit used from --first-frame on)")
     ap.add_argument("--first-frame", type=int, default=0, help="the first training frame used (default 0)")
+    ap.add_argument("--horizon", type=int, default=None, help="--objective rollout: restart each rollout from the "
+                    "trajectory every K steps (multiple shooting; default: one rollout over the window)")
     ap.add_argument("--trajectory", default="fit", choices=("fit", "truth"),
                     help="the reconstructed clothing (default) or the subject's true garment motion")
     ap.add_argument("--prior-std", type=float, default=None,
@@ -88,15 +92,16 @@ def main(argv=None) -> int:
         check_out_dir(out.parent, "--out")
         if out.exists() and out.is_dir():
             raise PicaError(f"--out: {str(out)!r} is a folder, expected a .json file")
+        if args.horizon is not None and args.objective != "rollout":
+            raise PicaError("--horizon: only with --objective rollout (the one-step fit predicts one step)")
         if args.objective == "rollout":
             from pica_ti.avatar.material_rollout import ROLLOUT_EVALS, fit_run_material_rollout
 
-            if args.trajectory != "fit":
-                raise PicaError("--objective rollout fits the reconstruction only (--trajectory fit)")
             evals = ROLLOUT_EVALS if args.evals is None else args.evals
             report = fit_run_material_rollout(run, density=args.density, evals=evals,
                                               frames=args.frames, first=args.first_frame, progress=not args.quiet,
-                                              prior_std=None if math.isinf(prior) else prior)
+                                              prior_std=None if math.isinf(prior) else prior,
+                                              source=args.trajectory, horizon=args.horizon)
         else:
             report = fit_run_material(run, density=args.density, iters=args.iters, frames=args.frames,
                                       source=args.trajectory, progress=not args.quiet, first=args.first_frame,

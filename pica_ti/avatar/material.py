@@ -36,9 +36,12 @@ def reconstructed_trajectory(av, frames: int, first: int = 0) -> tuple[np.ndarra
     return np.stack(cloth), np.stack(body), torch.stack(G)
 
 
-def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+def true_trajectory(run, av, frames: int, first: int = 0,
+                    garment_vertices: int | None = None) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
     """The synthetic subject's true garment (T,Nc,3) and body (T,V,3) motion, m, and the true
-    poses' bone transforms; PicaError unless the truth exists and shares the avatar's meshes."""
+    poses' bone transforms; PicaError unless the truth exists, its body shares the avatar's
+    mesh and its garment has ``garment_vertices`` vertices (default the avatar's clothing's;
+    :func:`true_garment_model` gives the true garment's own)."""
     sub_root = run.subject_root
     if sub_root is None:
         run.subject()  # raises, naming the missing folder
@@ -51,10 +54,12 @@ def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, n
     if g not in z or "body" not in z:
         raise PicaError(f"{f}: no trajectory for the garment {g!r} (or the body) that subject.json names")
     cloth, body = np.asarray(z[g], np.float64), np.asarray(z["body"], np.float64)
-    if cloth.shape[1] != av.cloth_rest.shape[0] or body.shape[1] != av.body_rest.shape[0]:
+    nc = av.cloth_rest.shape[0] if garment_vertices is None else int(garment_vertices)
+    if cloth.shape[1] != nc or body.shape[1] != av.body_rest.shape[0]:
         raise PicaError(f"{f}: the true meshes ({body.shape[1]} body, {cloth.shape[1]} garment vertices) are not the "
-                        f"avatar's ({av.body_rest.shape[0]}, {av.cloth_rest.shape[0]}): the fit used another "
-                        "template or body topology, so --trajectory truth cannot be used")
+                        f"ones expected ({av.body_rest.shape[0]} body as the avatar's, {nc} garment): the fit used "
+                        "another body topology, or the subject's template no longer makes its garment, so "
+                        "--trajectory truth cannot be used")
     if first + frames > len(cloth):
         raise PicaError(f"{f}: has {len(cloth)} frames, {first + frames} were asked for")
     rv, tr = true_poses(run)
@@ -62,6 +67,21 @@ def true_trajectory(run, av, frames: int, first: int = 0) -> tuple[np.ndarray, n
         G = true_body(run, av).transforms(torch.as_tensor(rv[first:first + frames]).double(),
                                           torch.as_tensor(tr[first:first + frames]).double())
     return cloth[first:first + frames], body[first:first + frames], G
+
+
+def true_garment_model(run, av, material: Material) -> ClothModel:
+    """The synthetic subject's true garment as a ClothModel with ``material``: the subject's
+    template on the true body (its own rest shape, weights, pins and waistband), the model the
+    truth was simulated with."""
+    from pica_ti.avatar.model import template_garment
+
+    meta = dict(run.subject_meta())
+    tb = true_body(run, av)
+    if tb is not av.body:  # the true garment was made on the true body, not the estimate
+        meta["body"] = {**(meta.get("body") or {}), "phenotype": load_truth_phenotype(run)}
+    g = template_garment(meta, tb, run.subject_root / "subject.json")
+    g.material = material
+    return ClothModel.from_garment(g)
 
 
 def load_truth_phenotype(run) -> dict:
@@ -138,21 +158,13 @@ def fit_run_material(run, density: float | None = None, iters: int = 8, frames: 
     if source == "fit":
         model = ClothModel.from_mesh(CLOTHING, L.cloth_rest, L.cloth_faces, L.pinned, L.cloth_weights, start)
     else:  # the true garment: the subject's template, its own weights and pins
-        from pica_ti.avatar.model import template_garment
-
-        meta = dict(run.subject_meta())
-        tb = true_body(run, av)
-        if tb is not av.body:  # the true garment was made on the true body, not the estimate
-            meta["body"] = {**(meta.get("body") or {}), "phenotype": load_truth_phenotype(run)}
-        g = template_garment(meta, tb, run.subject_root / "subject.json")
-        g.material = start
-        model = ClothModel.from_garment(g)
+        model = true_garment_model(run, av, start)
     if model.pinned.all():
         raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
     if source == "fit":
         cloth, body, G = reconstructed_trajectory(av, n, first)
     else:
-        cloth, body, G = true_trajectory(run, av, n, first)
+        cloth, body, G = true_trajectory(run, av, n, first, garment_vertices=model.num_vertices)
     faces = L.body_faces
     model.body_proxy = body_proxy_faces(model, G, body, faces)
     fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0

@@ -16,10 +16,10 @@ as in Eq. 18: the motion barely determines it), clamped to
 skirt costs about 1.5 s, and forty of them are cheaper than one Eq. 18 fit of 6 steps.
 
 The search's data term counts each frame as one observation with the starting material's mean
-squared error as its variance, D = T/2 * MSE / MSE_start (nats). That is a modelling choice, not
-a derived likelihood; it makes a change of the error by 1/T of itself worth half a nat, against
-the prior's 1/2 ((theta - theta0)/sigma)^2 (:data:`pica_ti.cloth.material_fit.PRIOR_STD`, a
-factor 3 per std).
+squared error as its variance, D = T/2 * MSE / MSE_start (nats; MSE_start at least
+:data:`MSE_FLOOR`). That is a modelling choice, not a derived likelihood; it makes a change of
+the error by 1/T of itself worth half a nat, against the prior's 1/2 ((theta - theta0)/sigma)^2
+(:data:`pica_ti.cloth.material_fit.PRIOR_STD`, a factor 3 per std).
 
 A rollout's errors are correlated in time, and what the report says of the fit is corrected for
 it: the frames count as :func:`effective_frames` of the residual at the optimum (T for errors
@@ -56,6 +56,10 @@ CURVATURE_STEP = math.log(1.5)
 #: a ratio is reported as determined when the data carries at least this share of its
 #: posterior curvature
 DETERMINED_WEIGHT = 0.5
+#: m^2: the least variance the data term assumes, (0.1 mm)^2. A rollout from the true material
+#: of a subject's true garment reproduces its motion exactly (MSE 0), and a variance of zero
+#: would make every other material infinitely unlikely
+MSE_FLOOR = 1e-8
 
 
 def effective_frames(residual: np.ndarray) -> float:
@@ -134,11 +138,12 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
     t0 = time.perf_counter()
     start = np.clip(theta0, lo, hi)
     mse0 = mse(start)
-    if not (math.isfinite(mse0) and mse0 > 0):
+    if not math.isfinite(mse0):
         raise PicaError(f"{where}: the rollout from the start material is not finite (MSE {mse0}); nothing to fit from")
+    scale = max(mse0, MSE_FLOOR)
 
     def data(theta) -> float:
-        return 0.5 * n * mse(theta) / mse0
+        return 0.5 * n * mse(theta) / scale
 
     def objective(theta) -> float:
         prior = 0.0 if math.isinf(sigma) else 0.5 * float((((np.clip(theta, lo, hi) - theta0) / sigma) ** 2).sum())
@@ -197,31 +202,120 @@ def fit_ratios_by_rollout(simulate, target: np.ndarray, base: Material, density:
 
 def fit_run_material_rollout(run, density: float | None = None, evals: int = ROLLOUT_EVALS,
                              frames: int | None = None, first: int = 0, progress: bool = False,
-                             init: Material | None = None, prior_std: float | None = PRIOR_STD) -> dict:
+                             init: Material | None = None, prior_std: float | None = PRIOR_STD,
+                             source: str = "fit", horizon: int | None = None) -> dict:
     """Fit the clothing material of the finished fit ``run`` (a FittedRun) by rollouts over
     training frames first..first+frames-1 (default all), the areal ``density`` kg/m^2 held
     (default the default material's), starting from and with a prior centred on ``init``
     (default the default Material), std ``prior_std`` per log-ratio (None: no prior).
-    Returns the material.json contents, in the layout of
+    ``source`` "fit": the avatar's clothing simulated through its fitted poses against the
+    reconstruction; "truth": the synthetic subject's true garment
+    (:func:`pica_ti.avatar.material.true_garment_model`) simulated from its true state through
+    the true body against its true motion, which says what the objective recovers from perfect
+    data. ``horizon`` K: multiple shooting, each rollout restarted from the target's state (its
+    velocity the backward difference) every K steps, so a material is scored by K-step
+    predictions (None: one rollout over the window). Returns the material.json contents, in the
+    layout of
     :func:`pica_ti.avatar.material.fit_run_material` ('objective': 'rollout')."""
+    from pica_ti.avatar.material import TRAJECTORIES
+
+    if source not in TRAJECTORIES:
+        raise PicaError(f"--trajectory: expected one of {', '.join(TRAJECTORIES)}, got {source!r}")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1):
+        raise PicaError(f"--horizon: expected an integer >= 1 (steps per shooting window), got {horizon!r}")
     av = run.avatar
     ck = run.root / "avatar.pt"
     n = material_window(run, frames, first)
-    if len(np.unique(av.cloth_pinned)) == av.cloth_rest.shape[0]:
-        raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
     base = init or Material()
     fps = float(run.subject_meta().get("fps", 30.0)) if run.subject_root is not None else 30.0
-    motion = training_motion(av, first, n, fps)
-    layers = avatar_layers(av, "reconstruction", start_frame=first)
-    target = reconstructed_trajectory(av, n, first)[0]
+    if source == "fit":
+        if len(np.unique(av.cloth_pinned)) == av.cloth_rest.shape[0]:
+            raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
+        target = reconstructed_trajectory(av, n, first)[0]
+        if horizon is None:
+            motion = training_motion(av, first, n, fps)
+            layers = avatar_layers(av, "reconstruction", start_frame=first)
 
-    def simulate(mat: Material) -> np.ndarray:
-        return simulate_avatar(av, motion, mat, "classical", n, fps, layers=layers)["cloth_x"]
-
+            def simulate(mat: Material) -> np.ndarray:
+                return simulate_avatar(av, motion, mat, "classical", n, fps, layers=layers)["cloth_x"]
+        else:
+            simulate = _shooting(lambda mat, s, e: _avatar_window(av, mat, first + s, e - s + 1, fps, target, s),
+                                 n, horizon)
+    else:
+        simulate, target = _true_rollout(run, av, n, first, fps, base, horizon)
     fit = fit_ratios_by_rollout(simulate, target, base, density, evals, prior_std, progress, where=str(ck))
-    return {"material": fit["material"], "fit": fit, "trajectory": "fit", "objective": "rollout", "frames": n,
+    fit["horizon"] = horizon
+    return {"material": fit["material"], "fit": fit, "trajectory": source, "objective": "rollout", "frames": n,
             "first_frame": first, "density_held": fit["material"]["density"], "fps": fps,
             "prior": {**fit["prior"], "note": "Gaussian prior on log(stiffness/density) per ratio, centred on the "
                                               "start material; std_log null: no prior"},
             "note": "the areal density is held, not fitted: scaling density and stiffness together leaves the "
                     "motion unchanged except through contact"}
+
+
+def _shooting(window, n: int, horizon: int):
+    """simulate(material) -> (n,N,3) of multiple shooting: frame 0 is the target's own (no
+    prediction), and the windows [s, s+horizon] for s = 0, horizon, ... each roll out from the
+    target's frame s; ``window(material, s, e)`` returns the rollout of frames s..e."""
+
+    def simulate(mat: Material) -> np.ndarray:
+        parts = []
+        for s in range(0, n - 1, horizon):
+            e = min(s + horizon, n - 1)
+            x = window(mat, s, e)
+            parts.append(x[:1] if s == 0 else x[:0])
+            parts.append(x[1:])
+        return np.concatenate(parts)
+
+    return simulate
+
+
+def _avatar_window(av, mat: Material, frame: int, frames: int, fps: float, target: np.ndarray, s: int) -> np.ndarray:
+    """The avatar's clothing rolled out for ``frames`` frames from training frame ``frame``, the
+    start the reconstruction (as :func:`pica_ti.avatar.animate.avatar_setup` takes it) with the
+    reconstruction's backward-difference velocity (zero at the window's first frame 0)."""
+    from pica_ti.avatar.animate import avatar_setup
+    from pica_ti.cloth.model import ClothState
+    from pica_ti.sim.rollout import rollout
+
+    motion = training_motion(av, frame, frames, fps)
+    layers = avatar_layers(av, "reconstruction", start_frame=frame)
+    setup = avatar_setup(av, motion, mat, "classical", frames, fps, layers=layers)
+    x0 = setup.initial[0].x
+    v0 = (target[s] - target[s - 1]) * fps if s > 0 else np.zeros_like(x0)
+    setup.initial[0] = ClothState(x0, v0)
+    return rollout(None, setup).x[setup.models[0].name]
+
+
+def _true_rollout(run, av, n: int, first: int, fps: float, base: Material, horizon: int | None = None):
+    """(simulate, target) of the true garment: simulate(material) rolls the true model out
+    from the true state at ``first`` (its velocity from the frame before, zero at frame 0)
+    through the true body with the classical stepper (auto substeps, as subjects are made),
+    restarted from the true state every ``horizon`` steps when given; target the true motion
+    (n,Nc,3) m."""
+    from pica_ti.avatar.material import true_garment_model, true_trajectory
+    from pica_ti.cloth.contacts import body_proxy_faces
+    from pica_ti.cloth.model import BodyFrame, ClothState
+    from pica_ti.sim.rollout import Setup, rollout
+
+    model = true_garment_model(run, av, base)
+    if model.pinned.all():
+        raise PicaError(f"{run.root / 'avatar.pt'}: every vertex of the true garment is pinned; no material to fit")
+    k = 1 if first > 0 else 0  # one frame before the window gives the start velocity
+    cloth, body, G = true_trajectory(run, av, n + k, first - k, garment_vertices=model.num_vertices)
+    faces = av.body_faces.numpy().copy()
+    model.body_proxy = body_proxy_faces(model, G[k:], body[k:], faces)
+    dt = 1.0 / fps
+
+    def window(mat: Material, s: int, e: int) -> np.ndarray:  # frames s..e of the window (target indices)
+        a, b = s + k, e + k
+        m = replace(model, material=mat)
+        v0 = (cloth[a] - cloth[a - 1]) / dt if a > 0 else np.zeros_like(cloth[a])
+        frames_ = [BodyFrame(body[t], faces, G[t]) for t in range(a, b + 1)]
+        setup = Setup("truth", dt, G[a:b + 1], body[a:b + 1], faces, frames_, [m], ["classical"],
+                      [ClothState(cloth[a].copy(), v0)], "auto")
+        return rollout(None, setup).x[m.name]
+
+    if horizon is None:
+        return (lambda mat: window(mat, 0, n - 1)), cloth[k:]
+    return _shooting(window, n, horizon), cloth[k:]

@@ -53,6 +53,9 @@ def main(argv=None) -> int:
                          "tools/fit_material.py)")
     ap.add_argument("--material-evals", type=int, default=40, help="rollouts at most of the rollout material fit "
                     "(default 40)")
+    ap.add_argument("--material-horizon", type=int, default=4, help="rollout material fit: steps between restarts "
+                    "from the reconstruction (multiple shooting; default 4; 0: one rollout over every training "
+                    "frame, the default before session 18)")
     ap.add_argument("--material-iters", type=int, default=3, help="Levenberg-Marquardt iterations of the material "
                     "fit (default 3)")
     ap.add_argument("--material-frames", type=int, default=8, help="frames of the material fit, the last of the "
@@ -88,7 +91,9 @@ def main(argv=None) -> int:
          + [a for kv in args.fit_set for a in ("--set", kv)]
          + (["--resume"] if (fit / "checkpoint.pt").is_file() else []) + q),
         ("fit the material (Eq. 18)", fit / "material.json", "fit_material",
-         ([fit, "--objective", "rollout", "--evals", args.material_evals] if args.material_objective == "rollout" else
+         ([fit, "--objective", "rollout", "--evals", args.material_evals]
+          + (["--horizon", args.material_horizon] if args.material_horizon else [])
+          if args.material_objective == "rollout" else
           [fit, "--iters", args.material_iters, "--frames", min(args.material_frames, args.frames),
            "--first-frame", max(0, args.frames - args.material_frames)]) + q),
         ("animate the test motion", anim / "metrics.json", "animate",

@@ -48,9 +48,9 @@ def main(argv=None) -> int:
     ap.add_argument("--test-motion", default="spin", help="the novel motion (default spin)")
     ap.add_argument("--stepper", default="classical", choices=("classical", "neural"))
     ap.add_argument("--material-objective", default="rollout", choices=("rollout", "one-step"),
-                    help="rollout: whole rollouts over every training frame (default; robust to a noisy "
-                         "reconstruction); one-step: Eq. 18 over the last --material-frames (see "
-                         "tools/fit_material.py)")
+                    help="rollout: rollouts over every training frame, restarted every --material-horizon "
+                         "steps (default; robust to a noisy reconstruction); one-step: Eq. 18 over the last "
+                         "--material-frames (see tools/fit_material.py)")
     ap.add_argument("--material-evals", type=int, default=40, help="rollouts at most of the rollout material fit "
                     "(default 40)")
     ap.add_argument("--material-horizon", type=int, default=4, help="rollout material fit: steps between restarts "

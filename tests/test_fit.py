@@ -51,19 +51,23 @@ def test_tiny_subject_reaches_the_stated_psnr_on_the_held_out_view(fitted):
     assert h[-1]["total"] < h[0]["total"]
 
 
+def interrupt_at(subject, out, cfg, step: int) -> None:
+    """Run the fit into ``out`` and stop it with a Ctrl-C after ``step`` steps."""
+    def stop(it):
+        if it == step:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(subject, out, cfg, progress=False, on_step=stop)
+
+
 def test_resume_after_an_interrupt_continues_exactly(subject, tmp_path):
     """A run interrupted at step 12 and resumed ends bit-for-bit where an uninterrupted run
     ends (seeded sampling, saved optimiser and RNG states, deterministic kernels)."""
     torch.set_num_threads(1)
     cfg = FitConfig(iters=24, minutes=1e4, checkpoint_s=1e9)
     a, _ = fit(subject, tmp_path / "a", cfg, progress=False)
-
-    def stop(it):
-        if it == 12:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        fit(subject, tmp_path / "b", cfg, progress=False, on_step=stop)
+    interrupt_at(subject, tmp_path / "b", cfg, 12)
     ck = torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=False)
     assert ck["iteration"] == 12
     from pica_ti.errors import PicaError
@@ -80,21 +84,15 @@ def test_resume_after_an_interrupt_continues_exactly(subject, tmp_path):
 def test_the_physics_term_resumes_exactly_and_fits_the_material_jointly(subject, tmp_path):
     """With lambda_phys (pica_ti/avatar/physics_term.py, material fitted jointly) an interrupted
     and resumed run ends bit-for-bit where an uninterrupted one does, the ratios included; the
-    ratios moved from the start material; a checkpoint made without the term refuses to resume
-    with it."""
+    ratios moved from the start material; a checkpoint made with the term refuses to resume
+    without it."""
     from pica_ti.cloth.material import Material
     from pica_ti.errors import PicaError
 
     torch.set_num_threads(1)
     cfg = FitConfig(iters=8, minutes=1e4, checkpoint_s=1e9, lambda_phys=30.0)
     a, log_a = fit(subject, tmp_path / "a", cfg, progress=False)
-
-    def stop(it):
-        if it == 4:
-            raise KeyboardInterrupt
-
-    with pytest.raises(KeyboardInterrupt):
-        fit(subject, tmp_path / "b", cfg, progress=False, on_step=stop)
+    interrupt_at(subject, tmp_path / "b", cfg, 4)
     b, log_b = fit(subject, tmp_path / "b", cfg, progress=False, resume=True)
     sa, sb = a.state_dict(), b.state_dict()
     for k in sa:

@@ -420,9 +420,9 @@ def test_rollout_fit_on_the_true_trajectory_reproduces_the_truth(tiny_run, tmp_p
 
 
 def test_multiple_shooting_stitches_windows_that_start_from_the_target():
-    """_shooting: frame 0 is the first window's own start, every later frame comes from the
+    """multiple_shooting: frame 0 is the first window's own start, every later frame comes from the
     window that predicts it, each window starting at a multiple of the horizon."""
-    from pica_ti.avatar.material_rollout import _shooting
+    from pica_ti.avatar.material_rollout import multiple_shooting
 
     calls = []
 
@@ -430,7 +430,7 @@ def test_multiple_shooting_stitches_windows_that_start_from_the_target():
         calls.append((s, e))
         return np.array([100.0 * s + t for t in range(s, e + 1)])[:, None, None]
 
-    x = _shooting(window, 8, 3)(None)
+    x = multiple_shooting(window, 8, 3)(None)
     assert calls == [(0, 3), (3, 6), (6, 7)]
     assert x[:, 0, 0].tolist() == [0, 1, 2, 3, 304, 305, 306, 607]
 

@@ -2,8 +2,9 @@
 stopped and not for another material; the linearised one-step error reads a known displacement
 of a simulated state as that displacement (the raw force, mass-scaled, reads it 31 times too
 large); its gradient is the derivative of the value with the metric's point held and, in the
-material, with the metric following it (central differences, float64); minimising it over the stiffness/density ratios recovers a swung sheet's
-material; and a cloth that does not slip keeps a finite force gradient (friction's Huber)."""
+material, with the metric following it (central differences, float64); minimising it over the
+stiffness/density ratios recovers a swung sheet's material; and a cloth that does not slip
+keeps a finite force gradient (friction's Huber)."""
 import math
 
 import numpy as np

@@ -239,8 +239,10 @@ def fit_run_material_rollout(run, density: float | None = None, evals: int = ROL
             def simulate(mat: Material) -> np.ndarray:
                 return simulate_avatar(av, motion, mat, "classical", n, fps, layers=layers)["cloth_x"]
         else:
-            simulate = _shooting(lambda mat, s, e: _avatar_window(av, mat, first + s, e - s + 1, fps, target, s),
-                                 n, horizon)
+            def window(mat: Material, s: int, e: int) -> np.ndarray:
+                return _avatar_window(av, mat, first + s, e - s + 1, fps, target, s)
+
+            simulate = multiple_shooting(window, n, horizon)
     else:
         simulate, target = _true_rollout(run, av, n, first, fps, base, horizon)
     fit = fit_ratios_by_rollout(simulate, target, base, density, evals, prior_std, progress, where=str(ck))
@@ -253,7 +255,7 @@ def fit_run_material_rollout(run, density: float | None = None, evals: int = ROL
                     "motion unchanged except through contact"}
 
 
-def _shooting(window, n: int, horizon: int):
+def multiple_shooting(window, n: int, horizon: int):
     """simulate(material) -> (n,N,3) of multiple shooting: frame 0 is the target's own (no
     prediction), and the windows [s, s+horizon] for s = 0, horizon, ... each roll out from the
     target's frame s; ``window(material, s, e)`` returns the rollout of frames s..e."""
@@ -318,4 +320,4 @@ def _true_rollout(run, av, n: int, first: int, fps: float, base: Material, horiz
 
     if horizon is None:
         return (lambda mat: window(mat, 0, n - 1)), cloth[k:]
-    return _shooting(window, n, horizon), cloth[k:]
+    return multiple_shooting(window, n, horizon), cloth[k:]

@@ -8,9 +8,10 @@ at the third (:class:`pica_ti.cloth.residual.LinearisedStepError`, m^2): how far
 step from the first two would put the cloth from the third, with the clothing model
 :mod:`pica_ti.avatar.animate` simulates (the fitted rest shape, the template's pins, the fitted
 weights) and the body of the same frames, whose pose and shape the term does not move
-(:meth:`pica_ti.avatar.model.Avatar.clothing_on_held_body`). Its gradient reaches the three frames' clothing and, with ``material="joint"``, the
-three stiffness-to-density ratios, which are then fitted with the avatar (log ratios, the
-areal density held, as in :mod:`pica_ti.cloth.material_fit`, clamped to its RATIO_BOX).
+(:meth:`pica_ti.avatar.model.Avatar.clothing_on_held_body`). Its gradient reaches the three
+frames' clothing and, with ``material="joint"``, the three stiffness-to-density ratios, which
+are then fitted with the avatar (log ratios, the areal density held, as in
+:mod:`pica_ti.cloth.material_fit`, clamped to its RATIO_BOX).
 
 The rest shape follows the fitted rest offsets every :data:`REST_REFRESH` calls (detached:
 physics does not move the pattern), and the contacts are the stepper's last pass at frame t,

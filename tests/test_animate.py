@@ -364,11 +364,12 @@ def test_a_material_fit_without_clothing_is_refused(tiny_run, tmp_path, capsys):
     assert not (bare / "material.json").exists()
 
 
-@pytest.mark.parametrize("extra, word", [(["--evals", "0"], "--evals"), (["--trajectory", "truth"], "reconstruction only")])
+@pytest.mark.parametrize("extra, word", [(["--objective", "rollout", "--evals", "0"], "--evals"),
+                                         (["--objective", "rollout", "--horizon", "0"], "--horizon"),
+                                         (["--objective", "one-step", "--horizon", "2"], "only with --objective rollout")])
 def test_a_bad_rollout_material_fit_is_refused(tiny_run, tmp_path, capsys, extra, word):
     out = tmp_path / "m.json"
-    refused_in_process(tool("fit_material"), [tiny_run, "--objective", "rollout", "--out", out, "--quiet"] + extra,
-                       capsys, word)
+    refused_in_process(tool("fit_material"), [tiny_run, "--out", out, "--quiet"] + extra, capsys, word)
     assert not out.exists()
 
 

@@ -36,12 +36,12 @@ def reconstructed_trajectory(av, frames: int, first: int = 0) -> tuple[np.ndarra
     return np.stack(cloth), np.stack(body), torch.stack(G)
 
 
-def true_trajectory(run, av, frames: int, first: int = 0,
-                    garment_vertices: int | None = None) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+def true_trajectory(run, av, frames: int, first: int, garment_vertices: int) -> tuple[np.ndarray, np.ndarray,
+                                                                                   torch.Tensor]:
     """The synthetic subject's true garment (T,Nc,3) and body (T,V,3) motion, m, and the true
     poses' bone transforms; PicaError unless the truth exists, its body shares the avatar's
-    mesh and its garment has ``garment_vertices`` vertices (default the avatar's clothing's;
-    :func:`true_garment_model` gives the true garment's own)."""
+    mesh and its garment has ``garment_vertices`` vertices (the true garment model's,
+    :func:`true_garment_model`)."""
     sub_root = run.subject_root
     if sub_root is None:
         run.subject()  # raises, naming the missing folder
@@ -54,7 +54,7 @@ def true_trajectory(run, av, frames: int, first: int = 0,
     if g not in z or "body" not in z:
         raise PicaError(f"{f}: no trajectory for the garment {g!r} (or the body) that subject.json names")
     cloth, body = np.asarray(z[g], np.float64), np.asarray(z["body"], np.float64)
-    nc = av.cloth_rest.shape[0] if garment_vertices is None else int(garment_vertices)
+    nc = int(garment_vertices)
     if cloth.shape[1] != nc or body.shape[1] != av.body_rest.shape[0]:
         raise PicaError(f"{f}: the true meshes ({body.shape[1]} body, {cloth.shape[1]} garment vertices) are not the "
                         f"ones expected ({av.body_rest.shape[0]} body as the avatar's, {nc} garment): the fit used "

@@ -42,9 +42,11 @@ from dataclasses import asdict, replace
 import numpy as np
 from tqdm import tqdm
 
-from pica_ti.avatar.animate import avatar_layers, simulate_avatar
+from pica_ti.avatar.animate import avatar_layers
 from pica_ti.avatar.material import material_window, reconstructed_trajectory
 from pica_ti.body.motion import Motion
+from pica_ti.cloth.model import ClothState
+from pica_ti.sim.rollout import Setup, rollout
 from pica_ti.cloth.material import Material
 from pica_ti.cloth.material_fit import PRIOR_STD, RATIO_BOX, RATIOS
 from pica_ti.errors import PicaError
@@ -232,19 +234,10 @@ def fit_run_material_rollout(run, density: float | None = None, evals: int = ROL
         if len(np.unique(av.cloth_pinned)) == av.cloth_rest.shape[0]:
             raise PicaError(f"{ck}: every clothing vertex is pinned; nothing moves by physics, so no material to fit")
         target = reconstructed_trajectory(av, n, first)[0]
-        if horizon is None:
-            motion = training_motion(av, first, n, fps)
-            layers = avatar_layers(av, "reconstruction", start_frame=first)
-
-            def simulate(mat: Material) -> np.ndarray:
-                return simulate_avatar(av, motion, mat, "classical", n, fps, layers=layers)["cloth_x"]
-        else:
-            def window(mat: Material, s: int, e: int) -> np.ndarray:
-                return _avatar_window(av, mat, first + s, e - s + 1, fps, target, s)
-
-            simulate = multiple_shooting(window, n, horizon)
+        window = _windows(lambda s, e: _avatar_window(av, base, first + s, e - s + 1, fps, target, s))
     else:
-        simulate, target = _true_rollout(run, av, n, first, fps, base, horizon)
+        window, target = _true_windows(run, av, n, first, fps, base)
+    simulate = (lambda mat: window(mat, 0, n - 1)) if horizon is None else multiple_shooting(window, n, horizon)
     fit = fit_ratios_by_rollout(simulate, target, base, density, evals, prior_std, progress, where=str(ck))
     fit["horizon"] = horizon
     return {"material": fit["material"], "fit": fit, "trajectory": source, "objective": "rollout", "frames": n,
@@ -272,13 +265,29 @@ def multiple_shooting(window, n: int, horizon: int):
     return simulate
 
 
-def _avatar_window(av, mat: Material, frame: int, frames: int, fps: float, target: np.ndarray, s: int) -> np.ndarray:
-    """The avatar's clothing rolled out for ``frames`` frames from training frame ``frame``, the
-    start the reconstruction (as :func:`pica_ti.avatar.animate.avatar_setup` takes it) with the
-    reconstruction's backward-difference velocity (zero at the window's first frame 0)."""
+def _windows(setup_of):
+    """window(material, s, e) -> the rollout (e-s+1,N,3) of the Setup ``setup_of(s, e)`` with
+    its garment's material replaced; each window's Setup (body frames, collision proxy, start
+    state: none of them depend on the material) is built once, on first use."""
+    cache: dict = {}
+
+    def window(mat: Material, s: int, e: int) -> np.ndarray:
+        if (s, e) not in cache:
+            cache[(s, e)] = setup_of(s, e)
+        setup = cache[(s, e)]
+        m = replace(setup.models[0], material=mat)
+        st = setup.initial[0]
+        return rollout(None, replace(setup, models=[m], initial=[ClothState(st.x.copy(), st.v.copy())])).x[m.name]
+
+    return window
+
+
+def _avatar_window(av, mat: Material, frame: int, frames: int, fps: float, target: np.ndarray, s: int) -> Setup:
+    """The Setup of the avatar's clothing for ``frames`` frames from training frame ``frame``
+    through its fitted poses, the start the reconstruction (as
+    :func:`pica_ti.avatar.animate.avatar_setup` takes it) with the reconstruction's
+    backward-difference velocity (zero at the window's first frame, as a whole rollout starts)."""
     from pica_ti.avatar.animate import avatar_setup
-    from pica_ti.cloth.model import ClothState
-    from pica_ti.sim.rollout import rollout
 
     motion = training_motion(av, frame, frames, fps)
     layers = avatar_layers(av, "reconstruction", start_frame=frame)
@@ -286,19 +295,17 @@ def _avatar_window(av, mat: Material, frame: int, frames: int, fps: float, targe
     x0 = setup.initial[0].x
     v0 = (target[s] - target[s - 1]) * fps if s > 0 else np.zeros_like(x0)
     setup.initial[0] = ClothState(x0, v0)
-    return rollout(None, setup).x[setup.models[0].name]
+    return setup
 
 
-def _true_rollout(run, av, n: int, first: int, fps: float, base: Material, horizon: int | None = None):
-    """(simulate, target) of the true garment: simulate(material) rolls the true model out
-    from the true state at ``first`` (its velocity from the frame before, zero at frame 0)
-    through the true body with the classical stepper (auto substeps, as subjects are made),
-    restarted from the true state every ``horizon`` steps when given; target the true motion
-    (n,Nc,3) m."""
+def _true_windows(run, av, n: int, first: int, fps: float, base: Material):
+    """(window, target) of the true garment (:func:`_windows`): the true model rolled out from
+    the true state (its velocity from the frame before, zero at frame 0) through the true body
+    with the classical stepper (auto substeps, as subjects are made); target the true motion
+    (n,Nc,3) m of frames first..first+n-1."""
     from pica_ti.avatar.material import true_garment_model, true_trajectory
     from pica_ti.cloth.contacts import body_proxy_faces
-    from pica_ti.cloth.model import BodyFrame, ClothState
-    from pica_ti.sim.rollout import Setup, rollout
+    from pica_ti.cloth.model import BodyFrame
 
     model = true_garment_model(run, av, base)
     if model.pinned.all():
@@ -309,15 +316,11 @@ def _true_rollout(run, av, n: int, first: int, fps: float, base: Material, horiz
     model.body_proxy = body_proxy_faces(model, G[k:], body[k:], faces)
     dt = 1.0 / fps
 
-    def window(mat: Material, s: int, e: int) -> np.ndarray:  # frames s..e of the window (target indices)
+    def setup_of(s: int, e: int) -> Setup:  # frames s..e of the target
         a, b = s + k, e + k
-        m = replace(model, material=mat)
         v0 = (cloth[a] - cloth[a - 1]) / dt if a > 0 else np.zeros_like(cloth[a])
         frames_ = [BodyFrame(body[t], faces, G[t]) for t in range(a, b + 1)]
-        setup = Setup("truth", dt, G[a:b + 1], body[a:b + 1], faces, frames_, [m], ["classical"],
-                      [ClothState(cloth[a].copy(), v0)], "auto")
-        return rollout(None, setup).x[m.name]
+        return Setup("truth", dt, G[a:b + 1], body[a:b + 1], faces, frames_, [model], ["classical"],
+                     [ClothState(cloth[a].copy(), v0)], "auto")
 
-    if horizon is None:
-        return (lambda mat: window(mat, 0, n - 1)), cloth[k:]
-    return multiple_shooting(window, n, horizon), cloth[k:]
+    return _windows(setup_of), cloth[k:]

@@ -495,6 +495,31 @@ def _limit_strain_numpy(x, edges, rest, free, limit, iterations):
     return x, passes
 
 
+def test_strain_limiter_active_set_equals_full_passes(tiny_setup):
+    """The CPU kernel re-tests only the edges at vertices the last pass moved; on a garment
+    with one stretched patch (a few over-long edges that take all 200 passes) and on one
+    stretched everywhere it gives the full-pass kernels' positions bit for bit, over
+    repeated calls (its scratch stamps carry over between calls)."""
+    from pica_ti.kernels.strain import StrainLimiter
+
+    m = tiny_setup[0]
+    free = ~m.pinned
+    rng = np.random.default_rng(5)
+    patch = m.rest.copy()
+    far = np.argsort(np.linalg.norm(m.rest - m.rest[free][0], axis=1))[:6]
+    patch[far] += rng.normal(scale=0.03, size=(len(far), 3))
+    everywhere = m.rest * 1.3 + rng.normal(scale=0.005, size=m.rest.shape)
+    active = StrainLimiter(m.edges, m.rest_lengths, free)
+    full = StrainLimiter(m.edges, m.rest_lengths, free)
+    full.serial = False
+    for x in (patch, everywhere, patch, everywhere):
+        for it in (1, 7, 200):
+            a, b = active(x, 1.1, it), full(x, 1.1, it)
+            np.testing.assert_array_equal(a, b)
+            assert active.last_passes == full.last_passes
+    assert active.serial and full.last_passes == 200 and np.abs(a - x).max() > 1e-3
+
+
 @pytest.mark.parametrize("serial", [True, False])
 def test_strain_limiter_kernels_match_numpy_reference(serial, tiny_setup):
     """Both kernel paths (the CPU's one serial kernel, the GPU's two parallel loops per pass)

@@ -9,7 +9,10 @@ Passes repeat until no edge is over or ``iterations`` passes have run.
 Per-edge corrections are written per edge and gathered per vertex through a CSR incidence
 list, so no float atomics are needed. On the CPU backend all passes run in one serial
 kernel: on a few-core CPU one pass over a garment costs less than dispatching one parallel
-loop, and 50 passes would launch 100 of them (NOTES.md has the figures).
+loop, and 50 passes would launch 100 of them (NOTES.md has the figures). After its first
+pass that kernel re-tests only the edges at the vertices the previous pass moved (the others
+cannot have changed), with the same result bit for bit: a garment whose few stubborn edges
+hold it at the pass cap no longer pays for all its edges 50 times.
 On a GPU each pass is two parallel loops (on a many-core CPU those might win too; the
 choice is made by the backend only). Positions are float64 whatever the runtime
 precision: the safeguard edits the stepper's float64 state in place of a solver, and
@@ -66,17 +69,51 @@ def _vertex_update(v, x: ti.template(), w: ti.template(), ptr: ti.template(), in
 
 @ti.kernel
 def _limit_serial(x: V3, edges: I2, rest: F1, w: F1, ptr: I1, inc: I1, corr: V3, over: I1, limit: ti.f64,
-                  iterations: ti.i32) -> ti.i32:
+                  iterations: ti.i32, active: I1, edge_stamp: I1, cand: I1, moved: I1, vertex_stamp: I1,
+                  base: ti.i32) -> ti.i32:
+    """All passes in one serial loop. After the first pass only the edges at a vertex the
+    previous pass moved are tested again: any other edge kept its length, and it was not over
+    (an over edge moves its free ends), so it is still not over. The result is the full
+    pass's, bit for bit, at the cost of the few edges near the stubborn ones (a cloth that
+    never quite meets the limit runs all its passes on a handful of edges). ``active`` (E,),
+    ``edge_stamp`` (E,), ``cand``, ``moved``, ``vertex_stamp`` (N,) are scratch; the stamps
+    must hold values below ``base`` on entry, and leave with values below base + iterations + 1
+    (so a caller need not clear them between calls)."""
     passes = 0
+    n_moved = 0
     ti.loop_config(serialize=True)
-    for _ in range(iterations):
-        n_over = 0
-        for e in range(edges.shape[0]):
-            n_over += _edge_correction(e, x, edges, rest, w, limit, corr, over)
-        if n_over == 0:
+    for p in range(iterations):
+        n_act = 0
+        if p == 0:
+            for e in range(edges.shape[0]):
+                if _edge_correction(e, x, edges, rest, w, limit, corr, over):
+                    active[n_act] = e
+                    n_act += 1
+        else:
+            for k in range(n_moved):
+                v = moved[k]
+                for q in range(ptr[v], ptr[v + 1]):
+                    e = inc[q] // 2
+                    if edge_stamp[e] != base + p:
+                        edge_stamp[e] = base + p
+                        if _edge_correction(e, x, edges, rest, w, limit, corr, over):
+                            active[n_act] = e
+                            n_act += 1
+        if n_act == 0:
             break
-        for v in range(x.shape[0]):
-            _vertex_update(v, x, w, ptr, inc, corr, over)
+        # the vertices of this pass's over edges, once each
+        n_cand = 0
+        for k in range(n_act):
+            for s in ti.static(range(2)):
+                v = edges[active[k]][s]
+                if vertex_stamp[v] != base + p + 1 and w[v] > 0.0:
+                    vertex_stamp[v] = base + p + 1
+                    cand[n_cand] = v
+                    n_cand += 1
+        for k in range(n_cand):
+            _vertex_update(cand[k], x, w, ptr, inc, corr, over)
+            moved[k] = cand[k]
+        n_moved = n_cand
         passes += 1
     return passes
 
@@ -127,6 +164,13 @@ class StrainLimiter:
         self._x = ti.ndarray(VEC3, shape=n)
         self._corr = ti.ndarray(VEC3, shape=len(edges))
         self._over = ti.ndarray(ti.i32, shape=len(edges))
+        if self.serial:  # the active-set scratch (see _limit_serial)
+            self._active = ti.ndarray(ti.i32, shape=len(edges))
+            self._edge_stamp = _nd(np.zeros(len(edges), np.int32), ti.i32)
+            self._cand = ti.ndarray(ti.i32, shape=n)
+            self._moved = ti.ndarray(ti.i32, shape=n)
+            self._vertex_stamp = _nd(np.zeros(n, np.int32), ti.i32)
+            self._base = 1
         self.last_passes = 0
 
     def __call__(self, x: np.ndarray, limit: float, iterations: int = 50) -> np.ndarray:
@@ -137,18 +181,27 @@ class StrainLimiter:
             raise PicaError(f"strain limiter: positions must have shape ({self.n}, 3), got {x.shape}")
         if not limit > 1.0:
             raise PicaError(f"strain limiter: limit must be > 1, got {limit}")
-        self._x.from_numpy(np.ascontiguousarray(x))
         args = (self._edges, self._rest, self._w)
         if self.serial:
-            self.last_passes = int(_limit_serial(self._x, *args, self._ptr, self._inc, self._corr, self._over,
-                                                 float(limit), int(iterations)))
-        else:
-            self.last_passes = 0
-            for _ in range(int(iterations)):
-                if _edge_pass(self._x, *args, float(limit), self._corr, self._over) == 0:
-                    break
-                _vertex_pass(self._x, self._w, self._ptr, self._inc, self._corr, self._over)
-                self.last_passes += 1
+            iterations = int(iterations)
+            if self._base + iterations + 1 >= 2 ** 31:
+                self._edge_stamp.fill(0)
+                self._vertex_stamp.fill(0)
+                self._base = 1
+            # the CPU kernel edits a numpy copy in place (no upload or download launches)
+            out = np.array(x, dtype=np.float64, order="C", copy=True)
+            self.last_passes = int(_limit_serial(out, *args, self._ptr, self._inc, self._corr, self._over,
+                                                 float(limit), iterations, self._active, self._edge_stamp,
+                                                 self._cand, self._moved, self._vertex_stamp, self._base))
+            self._base += iterations + 1
+            return out
+        self._x.from_numpy(np.ascontiguousarray(x))
+        self.last_passes = 0
+        for _ in range(int(iterations)):
+            if _edge_pass(self._x, *args, float(limit), self._corr, self._over) == 0:
+                break
+            _vertex_pass(self._x, self._w, self._ptr, self._inc, self._corr, self._over)
+            self.last_passes += 1
         return self._x.to_numpy()
 
 

@@ -218,6 +218,33 @@ def test_nearest_point_matches_brute_force(mesh_case, cell_size, radius):
     assert np.allclose(np.abs(res["signed"][found]), res["distance"][found], atol=tol)
 
 
+@pytest.mark.parametrize("cell_size", [None, 0.004])
+def test_serial_and_parallel_grid_builds_answer_alike(monkeypatch, cell_size):
+    """The one-launch serial build (small bodies) and the parallel passes (large ones) give
+    the same answers, both exact against brute force; 4 mm cells on a 0.3 m sphere overflow
+    the initial entry list, so both paths also grow it."""
+    from pica_ti.kernels import collision as C
+
+    V, F = perturbed_sphere(seed=6)
+    P = query_points(V, F, seed=8)
+    best = brute_force_distances(P, V, F).min(1)
+    out = {}
+    for name, limit in (("serial", 10 ** 9), ("parallel", 0)):
+        monkeypatch.setattr(C, "SERIAL_BUILD_MAX_FACES", limit)
+        col = BodyCollider(F, len(V), cell_size=cell_size)
+        cap = col.entries_capacity
+        col.update(V)
+        if cell_size is not None:
+            assert col.entries_capacity > cap, name  # the growth path ran
+        out[name] = col.query(P, 0.2)
+        found = out[name]["face"] >= 0
+        assert found.sum() > 50
+        np.testing.assert_allclose(out[name]["distance"][found], best[found], atol=_tol(), rtol=0)
+        assert np.array_equal(found, best <= 0.2 + _tol()) or np.abs(best[found != (best <= 0.2)] - 0.2).max() < _tol()
+    for k in out["serial"]:
+        np.testing.assert_array_equal(out["serial"][k], out["parallel"][k], err_msg=k)
+
+
 def test_nearest_point_matches_triangle_mesh_query():
     V, F = perturbed_sphere(seed=3)
     far = np.random.default_rng(1).normal(size=(40, 3))
@@ -249,25 +276,20 @@ def test_update_follows_a_moving_body():
     assert np.allclose(r0["normal"][f] @ R.T, r1["normal"][f], atol=1e-4)
 
 
-def test_an_update_to_the_same_vertices_keeps_the_grid_and_a_new_one_rebuilds(monkeypatch):
+def test_an_update_to_the_same_vertices_keeps_the_grid_and_a_new_one_rebuilds():
     # a step starts on the body the previous step ended on: that update is skipped, and only
     # that one (the moved body after it must still be rebuilt, also when the array the
     # caller passed was changed in place)
-    from pica_ti.kernels import collision as C
-
     V, F = perturbed_sphere(seed=4)
     P = query_points(V, F, seed=5)
-    builds = []
-    real = C._k_faces
-    monkeypatch.setattr(C, "_k_faces", lambda *a: builds.append(1) or real(*a))
     col = BodyCollider(F, len(V))
     W = V.copy()
     col.update(W)
     col.update(V.copy())
-    assert len(builds) == 1
+    assert col.builds == 1
     W += np.array([0.05, -0.02, 0.03])  # in place: the collider kept its own copy
     col.update(W)
-    assert len(builds) == 2
+    assert col.builds == 2
     fresh = BodyCollider(F, len(V))
     fresh.update(W)
     a, b = col.query(P, 0.1), fresh.query(P, 0.1)

@@ -37,6 +37,10 @@ __all__ = ["BodyCollider", "collision_energy", "checked_points", "checked_scalar
 
 _ND = ti.types.ndarray()
 _SCAN_BLOCK = 1024  # cells per block of the prefix sum
+#: a body of at most this many faces builds its grid in one serial launch (BodyCollider.update):
+#: six launches cost about 1 ms to dispatch here, the serial build of a garment's body proxy
+#: (~550 faces) far less; above it the parallel passes run
+SERIAL_BUILD_MAX_FACES = 4096
 
 # closest-point regions (which feature of the triangle holds the nearest point)
 REGION_FACE = 0
@@ -123,10 +127,12 @@ def _closest_on_triangle(p, a, b, c):
     return ti.Vector([u, v, w]), region
 
 
-@ti.kernel
-def _k_faces(verts: _ND, faces: _ND, ftri: _ND, fbox: _ND, fcross: _ND, fnormal: _ND, fcell: _ND, cnt: _ND,
-             ox: float, oy: float, oz: float, h: float, nx: int, ny: int, nz: int) -> int:
-    """Per face: corner coordinates, AABB, normals; count the grid cells its AABB overlaps."""
+@ti.func
+def _face_pass(verts: ti.template(), faces: ti.template(), ftri: ti.template(), fbox: ti.template(),
+               fcross: ti.template(), fnormal: ti.template(), fcell: ti.template(), cnt: ti.template(),
+               ox, oy, oz, h, nx, ny, nz):
+    """Per face: corner coordinates, AABB, normals; count the grid cells its AABB overlaps.
+    Returns the total of the counts."""
     o = ti.Vector([ox, oy, oz])
     dims = ti.Vector([nx, ny, nz])
     total = 0
@@ -162,8 +168,8 @@ def _k_faces(verts: _ND, faces: _ND, ftri: _ND, fbox: _ND, fcross: _ND, fnormal:
     return total
 
 
-@ti.kernel
-def _k_vertices(vf_start: _ND, vf_face: _ND, fcross: _ND, vnormal: _ND):
+@ti.func
+def _vertex_pass(vf_start: ti.template(), vf_face: ti.template(), fcross: ti.template(), vnormal: ti.template()):
     """Per vertex (gather over incident faces, no atomics): area-weighted unit normal."""
     for v in range(vnormal.shape[0]):
         sa = ti.Vector([0.0, 0.0, 0.0])
@@ -172,6 +178,28 @@ def _k_vertices(vf_start: _ND, vf_face: _ND, fcross: _ND, vnormal: _ND):
         na = _normalized(sa)
         for j in ti.static(range(3)):
             vnormal[v, j] = na[j]
+
+
+@ti.func
+def _fill_pass(fcell: ti.template(), cursor: ti.template(), entries: ti.template(), nx, ny):
+    """Register each face in every cell its AABB overlaps (slots from the prefix sum)."""
+    for f in range(fcell.shape[0]):
+        for iz in range(fcell[f, 0, 2], fcell[f, 1, 2] + 1):
+            for iy in range(fcell[f, 0, 1], fcell[f, 1, 1] + 1):
+                for ix in range(fcell[f, 0, 0], fcell[f, 1, 0] + 1):
+                    slot = ti.atomic_add(cursor[(iz * ny + iy) * nx + ix], 1)
+                    entries[slot] = f
+
+
+@ti.kernel
+def _k_faces(verts: _ND, faces: _ND, ftri: _ND, fbox: _ND, fcross: _ND, fnormal: _ND, fcell: _ND, cnt: _ND,
+             ox: float, oy: float, oz: float, h: float, nx: int, ny: int, nz: int) -> int:
+    return _face_pass(verts, faces, ftri, fbox, fcross, fnormal, fcell, cnt, ox, oy, oz, h, nx, ny, nz)
+
+
+@ti.kernel
+def _k_vertices(vf_start: _ND, vf_face: _ND, fcross: _ND, vnormal: _ND):
+    _vertex_pass(vf_start, vf_face, fcross, vnormal)
 
 
 @ti.func
@@ -224,13 +252,34 @@ def _k_scan_write(cnt: _ND, ncell: int, bs: int, bsum: _ND, start: _ND, cursor: 
 
 @ti.kernel
 def _k_fill(fcell: _ND, cursor: _ND, entries: _ND, nx: int, ny: int):
-    """Register each face in every cell its AABB overlaps (slots from the prefix sum)."""
-    for f in range(fcell.shape[0]):
-        for iz in range(fcell[f, 0, 2], fcell[f, 1, 2] + 1):
-            for iy in range(fcell[f, 0, 1], fcell[f, 1, 1] + 1):
-                for ix in range(fcell[f, 0, 0], fcell[f, 1, 0] + 1):
-                    slot = ti.atomic_add(cursor[(iz * ny + iy) * nx + ix], 1)
-                    entries[slot] = f
+    _fill_pass(fcell, cursor, entries, nx, ny)
+
+
+@ti.kernel
+def _k_build_serial(verts: _ND, faces: _ND, ftri: _ND, fbox: _ND, fcross: _ND, fnormal: _ND, fcell: _ND, cnt: _ND,
+                    vf_start: _ND, vf_face: _ND, vnormal: _ND, start: _ND, cursor: _ND, entries: _ND,
+                    ox: float, oy: float, oz: float, h: float, nx: int, ny: int, nz: int, capacity: int) -> int:
+    """The whole grid build of :meth:`BodyCollider.update` in one serial launch (a body proxy
+    of a few hundred faces costs less to build than six launches cost to dispatch): faces,
+    vertex normals, the exclusive prefix sum of the counts (zeroing them) and, when the
+    entries fit in ``capacity``, the fill. Returns the number of entries (the caller grows
+    the list and fills it when that exceeds the capacity)."""
+    total = 0
+    ti.loop_config(serialize=True)
+    for _ in range(1):
+        total = _face_pass(verts, faces, ftri, fbox, fcross, fnormal, fcell, cnt, ox, oy, oz, h, nx, ny, nz)
+        _vertex_pass(vf_start, vf_face, fcross, vnormal)
+        ncell = nx * ny * nz
+        acc = 0
+        for i in range(ncell):
+            start[i] = acc
+            cursor[i] = acc
+            acc += cnt[i]
+            cnt[i] = 0
+        start[ncell] = total
+        if total <= capacity:
+            _fill_pass(fcell, cursor, entries, nx, ny)
+    return total
 
 
 @ti.func
@@ -495,6 +544,8 @@ class BodyCollider:
         self._h0: float | None = None
         self._grid = None  # (origin (3,), h, dims (3,), ncell)
         self._last_vertices: np.ndarray | None = None
+        #: grid builds so far (an update to the vertices of the last one builds nothing)
+        self.builds = 0
         self._alloc()
 
     # --- topology (numpy, once) ---------------------------------------------------------
@@ -608,20 +659,37 @@ class BodyCollider:
         nx, ny, nz = (int(d) for d in dims)
         ncell = nx * ny * nz
         ox, oy, oz = (float(x) for x in lo)
-        total = _k_faces(v, self._faces_nd, self._ftri, self._fbox, self._fcross, self._fnormal, self._fcell,
-                         self._cnt,
-                         ox, oy, oz, h, nx, ny, nz)
-        _k_vertices(self._vf_start_nd, self._vf_face_nd, self._fcross, self._vnormal)
-        nb = (ncell + _SCAN_BLOCK - 1) // _SCAN_BLOCK
-        _k_scan_blocks(self._cnt, ncell, _SCAN_BLOCK, self._bsum)
-        _k_scan_top(self._bsum, nb)
-        _k_scan_write(self._cnt, ncell, _SCAN_BLOCK, self._bsum, self._start, self._cursor, int(total))
-        if total > self._entries_cap:
-            self._entries_cap = int(total * 1.25) + 1024
-            self._entries = ti.ndarray(ti.i32, (self._entries_cap,))
-        _k_fill(self._fcell, self._cursor, self._entries, nx, ny)
+        if self.num_faces <= SERIAL_BUILD_MAX_FACES:
+            total = _k_build_serial(v, self._faces_nd, self._ftri, self._fbox, self._fcross, self._fnormal,
+                                    self._fcell, self._cnt, self._vf_start_nd, self._vf_face_nd, self._vnormal,
+                                    self._start, self._cursor, self._entries, ox, oy, oz, h, nx, ny, nz,
+                                    self._entries_cap)
+            if total > self._entries_cap:
+                self._grow_entries(total)
+                _k_fill(self._fcell, self._cursor, self._entries, nx, ny)
+        else:
+            total = _k_faces(v, self._faces_nd, self._ftri, self._fbox, self._fcross, self._fnormal, self._fcell,
+                             self._cnt, ox, oy, oz, h, nx, ny, nz)
+            _k_vertices(self._vf_start_nd, self._vf_face_nd, self._fcross, self._vnormal)
+            nb = (ncell + _SCAN_BLOCK - 1) // _SCAN_BLOCK
+            _k_scan_blocks(self._cnt, ncell, _SCAN_BLOCK, self._bsum)
+            _k_scan_top(self._bsum, nb)
+            _k_scan_write(self._cnt, ncell, _SCAN_BLOCK, self._bsum, self._start, self._cursor, int(total))
+            if total > self._entries_cap:
+                self._grow_entries(total)
+            _k_fill(self._fcell, self._cursor, self._entries, nx, ny)
         self._grid = (np.array([ox, oy, oz]), float(h), (nx, ny, nz), ncell)
         self._last_vertices = v
+        self.builds += 1
+
+    @property
+    def entries_capacity(self) -> int:
+        """Slots of the grid's cell-entry list (grown when a frame needs more)."""
+        return self._entries_cap
+
+    def _grow_entries(self, total: int) -> None:
+        self._entries_cap = int(total * 1.25) + 1024
+        self._entries = ti.ndarray(ti.i32, (self._entries_cap,))
 
     def query(self, points, radius: float) -> dict[str, np.ndarray]:
         """Exact nearest points on the body of ``points`` (N,3) (metres) within ``radius`` (m).

@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
 from pica_ti.cloth.model import BodyFrame, ClothModel, ClothState
 from pica_ti.errors import PicaError
@@ -54,9 +55,13 @@ class FrameMotion:
     """The body and the skinned pin targets at both ends of one frame, and its substeps
     (body vertices and targets interpolated linearly within the frame)."""
 
-    def __init__(self, model: ClothModel, body_now: BodyFrame, body_next: BodyFrame, dt: float):
+    def __init__(self, model: ClothModel, body_now: BodyFrame, body_next: BodyFrame, dt: float,
+                 previous: "FrameMotion | None" = None):
         self.body_now, self.body_next, self.dt = body_now, body_next, dt
-        self.target_now = model.skinned(body_now.transforms)
+        if previous is not None and torch.equal(previous.body_next.transforms, body_now.transforms):
+            self.target_now = previous.target_next  # a rollout's frames chain: skinned once
+        else:
+            self.target_now = model.skinned(body_now.transforms)
         self.target_next = model.skinned(body_next.transforms)
 
     def substep(self, k: int, n: int) -> Substep:
@@ -129,7 +134,11 @@ class Stepper:
         ``body_next``; PicaError on a bad dt or a non-finite state in or out."""
         dt = check_dt(self.name, dt)
         state.check(f"stepper '{self.name}': input state of '{model.name}'")
-        frame = FrameMotion(model, body_now, body_next, dt)
+        # the last frame of this model: its end is usually this frame's start
+        last = self.__dict__.setdefault("_last_frames", {})
+        hit = last.get(id(model))
+        frame = FrameMotion(model, body_now, body_next, dt, hit[1] if hit is not None and hit[0] is model else None)
+        last[id(model)] = (model, frame)
         n = self.substeps_for(model, frame)
         self.begin_frame(model, frame, n)
         x, v = state.x.copy(), state.v.copy()

@@ -202,11 +202,13 @@ def two_level_preconditioner(K, model, labels: np.ndarray):
 
 
 def coarse_correction(K, model, inputs: StepInputs, x: np.ndarray, labels: np.ndarray,
-                      iterations: int = 1) -> np.ndarray:
+                      iterations: int = 1, loaded: bool = False) -> np.ndarray:
     """``x`` (N,3) m after ``iterations`` Galerkin Newton steps over the clusters ``labels``
     (N,) (see :func:`cluster_labels`) on the energy of ``inputs``; K: the garment's
-    ClothKernels. Each step only lowers the energy (or leaves x unchanged)."""
-    K.set_inputs(inputs)
+    ClothKernels. Each step only lowers the energy (or leaves x unchanged). loaded: K already
+    holds ``inputs`` (its last ``set_inputs``), so they are not loaded again."""
+    if not loaded:
+        K.set_inputs(inputs)
     return _coarse_steps(K, model, x, labels, iterations)
 
 

@@ -308,7 +308,7 @@ class NeuralStepper(Stepper):
         x_new[model.pinned] = pin[model.pinned]
         if self.coarse:
             x_new = correct(model, cache, prob.inputs, x_new, self.coarse, self.coarse_iters, self.smooth,
-                            self.sweeps, friction_from=prob.x_pred)
+                            self.sweeps, friction_from=prob.x_pred, loaded=True)  # step_problem loaded them
         if self.strain_limit:
             x_new = cache.limiter(x_new, self.strain_limit)
         if self.project:
@@ -318,7 +318,7 @@ class NeuralStepper(Stepper):
 
 def correct(model: ClothModel, cache: NeuralGarment, inputs: StepInputs, x: np.ndarray, clusters: int,
             iterations: int = 1, smooth: int = 0, sweeps: int = 1,
-            friction_from: np.ndarray | None = None) -> np.ndarray:
+            friction_from: np.ndarray | None = None, loaded: bool = False) -> np.ndarray:
     """The correction applied to a network answer ``x`` (N,3) m (stepper and trainer share it).
 
     smooth = 0: ``iterations`` coarse Galerkin steps over ``clusters`` clusters, frictionless,
@@ -330,13 +330,14 @@ def correct(model: ClothModel, cache: NeuralGarment, inputs: StepInputs, x: np.n
     solver's second pass lags it from its first. The stepper lags it from the network's
     base (the inertial guess plus one Jacobi step), more accurate on held-out motions than the
     network's answer, whose contact depths are its least trained output (NOTES.md).
-    Every stage only lowers its energy."""
+    Every stage only lowers its energy. loaded: the garment's kernels hold ``inputs`` already
+    (the frictionless step then skips loading them again)."""
     if cache.clusters is None or cache.cluster_count != clusters:
         cache.clusters = cluster_labels(model.rest, model.faces, model.pinned, clusters)
         cache.cluster_count = clusters
     K = cache.kernels
     if not smooth:
-        return coarse_correction(K, model, inputs, x, cache.clusters, iterations)
+        return coarse_correction(K, model, inputs, x, cache.clusters, iterations, loaded=loaded)
     inputs = friction_inputs(model, inputs, x if friction_from is None else friction_from)
     return two_grid_cycle(K, model, inputs, x, cache.clusters, smooth, sweeps)
 

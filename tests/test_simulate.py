@@ -235,3 +235,31 @@ def test_ctrl_c_while_the_results_are_written(tmp_path, monkeypatch, capsys, pre
         assert rc == 130 and "--resume" in err
         assert (tmp_path / "o" / ".checkpoint.pkl").exists()
         assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_a_frame_reuses_the_previous_end_targets_only_when_the_transforms_match(tiny_setup):
+    """A rollout's frames chain (one frame's end is the next one's start), so the stepper skins
+    the start targets only when they differ from the last frame's end: a frame that does not
+    chain, or a body whose transforms were edited in place since, is skinned afresh."""
+    from pica_ti.cloth.model import BodyFrame, ClothState
+    from pica_ti.cloth.stepper import Stepper
+
+    class StartTargets(Stepper):
+        name = "start-targets"
+
+        def substep(self, model, x, v, sub, frame):
+            return sub.skin0.copy(), np.zeros_like(x)
+
+    model, frames = tiny_setup
+    st = StartTargets()
+    s = ClothState(model.rest.copy(), np.zeros_like(model.rest))
+    expect = [model.skinned(f.transforms) for f in frames]
+    np.testing.assert_array_equal(st.step(model, s, frames[0], frames[1], 1 / 30).x, expect[0])
+    np.testing.assert_array_equal(st.step(model, s, frames[1], frames[2], 1 / 30).x, expect[1])  # chained
+    np.testing.assert_array_equal(st.step(model, s, frames[0], frames[2], 1 / 30).x, expect[0])  # not chained
+    edited = BodyFrame(frames[2].vertices, frames[2].faces, frames[2].transforms.clone())
+    st.step(model, s, frames[0], edited, 1 / 30)
+    edited.transforms[:, :3, 3] += 0.1  # in place, after it was the last frame's end
+    np.testing.assert_array_equal(st.step(model, s, edited, frames[1], 1 / 30).x,
+                                  model.skinned(edited.transforms))
+    assert np.abs(model.skinned(edited.transforms) - expect[2]).max() > 0.05

@@ -53,16 +53,20 @@ class Substep:
 
 class FrameMotion:
     """The body and the skinned pin targets at both ends of one frame, and its substeps
-    (body vertices and targets interpolated linearly within the frame)."""
+    (body vertices and targets interpolated linearly within the frame). ``previous``: the
+    frame before it, whose end targets are reused when its end transforms equal this
+    frame's start ones."""
 
     def __init__(self, model: ClothModel, body_now: BodyFrame, body_next: BodyFrame, dt: float,
                  previous: "FrameMotion | None" = None):
         self.body_now, self.body_next, self.dt = body_now, body_next, dt
-        if previous is not None and torch.equal(previous.body_next.transforms, body_now.transforms):
+        if previous is not None and torch.equal(previous.next_transforms, body_now.transforms):
             self.target_now = previous.target_next  # a rollout's frames chain: skinned once
         else:
             self.target_now = model.skinned(body_now.transforms)
         self.target_next = model.skinned(body_next.transforms)
+        #: the transforms target_next was skinned with (a copy: a caller may edit its own)
+        self.next_transforms = body_next.transforms.clone()
 
     def substep(self, k: int, n: int) -> Substep:
         """Substep k of n."""

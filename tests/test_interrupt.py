@@ -94,6 +94,18 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
 
 
+def _seconds_after(cmd, once, timeout=600):
+    """Run ``cmd`` to the end: (return code, stderr, seconds from the file ``once`` appearing
+    to the exit)."""
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while not once.exists() and p.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.01)
+    seen = time.time()
+    _, err = p.communicate(timeout=timeout)
+    return p.returncode, err, time.time() - seen
+
+
 def _sigint_after(cmd, delay, once=None):
     """Run ``cmd``; ``delay`` s after the file ``once`` appears (or after the start), Ctrl-C it."""
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -136,12 +148,14 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
     import torch
 
     base = [sys.executable, str(ROOT / "tools" / "fit.py"), str(tiny_subject), "--iters", "40", "--quiet"]
-    r = subprocess.run(base + ["--out", str(tmp_path / "full")], capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, r.stderr
+    rc, err, seconds = _seconds_after(base + ["--out", str(tmp_path / "full")], tmp_path / "full")
+    assert rc == 0, err
     part = tmp_path / "part"
     # timed from the moment fit.py creates its folder: on this VM the 40 steps run from about
-    # 2 s to 6 s after it (a delay from the start finished before the signal in a quiet CI run)
-    delay = float(np.random.default_rng(4).uniform(3.5, 5.0))
+    # 2 s to 6 s after it (a delay from the start finished before the signal in a quiet CI run),
+    # so the signal comes at a seeded share of the uninterrupted run's time after its folder
+    # (a fixed 3.5-5 s came before the first step on a slow VM, and the test skipped)
+    delay = float(np.random.default_rng(4).uniform(0.58, 0.83)) * seconds
     rc, err = _sigint_after(base + ["--out", str(part)], delay, once=part)
     if rc == 0:
         pytest.skip(f"the fit finished within {delay:.1f} s of its folder appearing: nothing was interrupted")
@@ -157,6 +171,33 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa), f"interrupted at step {done}"
     ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (tmp_path / "full", part))
     assert ma["psnr"] == mb["psnr"] and ma["iterations"] == mb["iterations"] == 40
+
+
+def test_fit_sigint_while_evaluating_leaves_an_unfinished_folder_that_resumes(tiny_subject, tmp_path):
+    """A Ctrl-C after training, while the held-out views render (once DIR/heldout appears),
+    ends with the resume hint and no traceback, leaves no avatar.pt (the finished-fit marker)
+    beside a half-written report, and --resume evaluates the checkpointed avatar to the
+    uninterrupted fit's outputs."""
+    import torch
+
+    from pica_ti.avatar.run_dir import load_run
+    from pica_ti.errors import PicaError
+
+    base = [sys.executable, str(ROOT / "tools" / "fit.py"), str(tiny_subject), "--iters", "10", "--quiet"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    r = subprocess.run(base + ["--out", str(full)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rc, err = _sigint_after(base + ["--out", str(part)], 0.0, once=part / "heldout")
+    assert rc == 130 and "--resume" in err and "Traceback" not in err, (rc, err)
+    assert (part / "checkpoint.pt").is_file() and not (part / "avatar.pt").exists()
+    with pytest.raises(PicaError, match="did not finish"):
+        load_run(part)
+    r = subprocess.run(base + ["--out", str(part), "--resume"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    sa, sb = (torch.load(d / "avatar.pt", weights_only=False)["state"] for d in (full, part))
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+    ma, mb = (json.loads((d / "metrics.json").read_text()) for d in (full, part))
+    assert ma["psnr"] == mb["psnr"] and mb["iterations"] == 10
 
 
 def test_ctrl_c_is_held_until_the_step_boundary():

@@ -12,8 +12,9 @@ the Anny phenotype along a linearised basis), and the clothing adapts from its t
 (--garment-template for a rough one). Then renders every held-out view and frame and writes
 DIR/metrics.json (led by the masked ActorsHQ protocol on the ring and off-ring held-out
 views; full-frame figures second; pose, shape and clothing errors against gt/ when the
-subject has it), DIR/heldout/VIEW_TTTT.png (render | truth | 4x error), DIR/avatar.pt and
-DIR/meshes.xdmf.
+subject has it), DIR/heldout/VIEW_TTTT.png (render | truth | 4x error), DIR/meshes.xdmf and,
+last, DIR/avatar.pt (its presence marks a finished fit). A Ctrl-C during that evaluation also
+exits 130: training is already checkpointed, and --resume redoes only the evaluation.
 """
 from __future__ import annotations
 
@@ -107,12 +108,12 @@ def main(argv=None) -> int:
     import torch
 
     from pica_ti.errors import PicaError
-    from pica_ti.avatar.fit import FitConfig, clothing_chamfer, estimate_errors, evaluate, fit, start_avatar, \
-        write_outputs
+    from pica_ti.avatar.fit import FitConfig, fit
     from pica_ti.avatar.subject import load_subject
     from pica_ti.io import check_out_dir, new_out_dir
 
     torch.set_num_threads(max(1, args.threads))
+    trained = False
     try:
         out = check_out_dir(args.out)
         if not math.isfinite(args.minutes) or args.minutes <= 0 or (args.iters is not None and args.iters < 1):
@@ -150,55 +151,70 @@ def main(argv=None) -> int:
         except KeyboardInterrupt:
             print(f"interrupted: progress saved in {out / 'checkpoint.pt'}; run again with --resume", file=sys.stderr)
             return 130
+        trained = True  # and checkpointed: an interrupt from here on loses only the evaluation
         load1 = os.getloadavg()
         t_eval = time.time()
-        lpips_net = None
-        if args.lpips_model:
-            from pica_ti.avatar.losses import load_perceptual
-
-            lpips_net = load_perceptual(args.lpips_model)
-        off_names = set(subject.meta.get("holdout_offring") or [])
-        ring = [i for i in hold if subject.views[i] not in off_names]
-        off = [i for i in hold if subject.views[i] in off_names]
-        ev_views = ring if ring else train
-        mid = subject.frames // 2
-        held = evaluate(av, subject, ev_views, renders_dir=out / "heldout",
-                        render_frames=(0, mid, subject.frames - 1), lpips_net=lpips_net)
-        offev = evaluate(av, subject, off, renders_dir=out / "heldout", render_frames=(0, mid, subject.frames - 1),
-                         lpips_net=lpips_net) if off else None
-        tr = evaluate(av, subject, train[:2], frames=range(0, subject.frames, max(1, subject.frames // 5)))
-        gb, gc = av.num_gaussians
-
-        def masked(ev):
-            return None if ev is None else {**ev["masked"], "views": sorted(ev["per_view"])}
-
-        metrics = {
-            "protocol": "ActorsHQ masked: crop to the true mask's bounding box, PSNR over mask pixels, SSIM (and "
-                        "LPIPS with --lpips-model) on the crop (docs/metrics.md); full-frame figures are secondary",
-            "masked": masked(held), "masked_offring": masked(offev),
-            "evaluated_on": ("held-out ring views" if ring else "training views (the subject holds no ring view out)"),
-            "estimates": estimate_errors(av, subject),
-            "clothing_chamfer_mm_start": clothing_chamfer(start_avatar(subject, cfg, train), subject),
-            "psnr": held["psnr"], "ssim": held["ssim"], "psnr_fg": held["psnr_fg"],
-            "offring_full_frame": None if offev is None else {k: offev[k] for k in ("psnr", "ssim", "psnr_fg")},
-            "per_view": {**held["per_view"], **(offev["per_view"] if offev else {})},
-            "train_views_check": {"psnr": tr["psnr"], "ssim": tr["ssim"], "views": [subject.views[i] for i in train[:2]]},
-            "train_seconds": round(log["train_seconds"], 1), "iterations": log["iterations"],
-            "eval_seconds": round(time.time() - t_eval, 1), "wall_seconds_this_run": round(time.time() - wall0, 1),
-            "subject": {"path": str(Path(args.subject).resolve()), "frames": subject.frames,
-                        "train_views": [subject.views[i] for i in train], "holdout_views": [subject.views[i] for i in hold],
-                        "size": [subject.cameras[0].width, subject.cameras[0].height]},
-            "gaussians": {"body": gb, "clothing": gc},
-            "machine": {"cpus": os.cpu_count(), "threads": args.threads, "platform": platform.platform(),
-                        "loadavg_start": [round(x, 2) for x in load0], "loadavg_end": [round(x, 2) for x in load1]},
-            "config": {k: v for k, v in vars(cfg).items()},
-            "physics": log.get("physics"),
-            "history": log["history"],
-        }
-        write_outputs(av, subject, out, metrics)
+        return _evaluate_and_write(args, out, subject, cfg, train, hold, av, log, load0, load1, wall0, t_eval)
     except PicaError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        if trained:
+            print(f"interrupted while evaluating: the trained avatar is in {out / 'checkpoint.pt'}; "
+                  f"run again with --resume to evaluate and write the outputs", file=sys.stderr)
+        else:
+            print("interrupted before the fit started: nothing was saved", file=sys.stderr)
+        return 130
+
+
+def _evaluate_and_write(args, out, subject, cfg, train, hold, av, log, load0, load1, wall0, t_eval) -> int:
+    """The held-out evaluation, DIR/metrics.json, meshes and avatar.pt, and the summary line."""
+    from pica_ti.avatar.fit import clothing_chamfer, estimate_errors, evaluate, start_avatar, write_outputs
+
+    lpips_net = None
+    if args.lpips_model:
+        from pica_ti.avatar.losses import load_perceptual
+
+        lpips_net = load_perceptual(args.lpips_model)
+    off_names = set(subject.meta.get("holdout_offring") or [])
+    ring = [i for i in hold if subject.views[i] not in off_names]
+    off = [i for i in hold if subject.views[i] in off_names]
+    ev_views = ring if ring else train
+    mid = subject.frames // 2
+    held = evaluate(av, subject, ev_views, renders_dir=out / "heldout",
+                    render_frames=(0, mid, subject.frames - 1), lpips_net=lpips_net)
+    offev = evaluate(av, subject, off, renders_dir=out / "heldout", render_frames=(0, mid, subject.frames - 1),
+                     lpips_net=lpips_net) if off else None
+    tr = evaluate(av, subject, train[:2], frames=range(0, subject.frames, max(1, subject.frames // 5)))
+    gb, gc = av.num_gaussians
+
+    def masked(ev):
+        return None if ev is None else {**ev["masked"], "views": sorted(ev["per_view"])}
+
+    metrics = {
+        "protocol": "ActorsHQ masked: crop to the true mask's bounding box, PSNR over mask pixels, SSIM (and "
+                    "LPIPS with --lpips-model) on the crop (docs/metrics.md); full-frame figures are secondary",
+        "masked": masked(held), "masked_offring": masked(offev),
+        "evaluated_on": ("held-out ring views" if ring else "training views (the subject holds no ring view out)"),
+        "estimates": estimate_errors(av, subject),
+        "clothing_chamfer_mm_start": clothing_chamfer(start_avatar(subject, cfg, train), subject),
+        "psnr": held["psnr"], "ssim": held["ssim"], "psnr_fg": held["psnr_fg"],
+        "offring_full_frame": None if offev is None else {k: offev[k] for k in ("psnr", "ssim", "psnr_fg")},
+        "per_view": {**held["per_view"], **(offev["per_view"] if offev else {})},
+        "train_views_check": {"psnr": tr["psnr"], "ssim": tr["ssim"], "views": [subject.views[i] for i in train[:2]]},
+        "train_seconds": round(log["train_seconds"], 1), "iterations": log["iterations"],
+        "eval_seconds": round(time.time() - t_eval, 1), "wall_seconds_this_run": round(time.time() - wall0, 1),
+        "subject": {"path": str(Path(args.subject).resolve()), "frames": subject.frames,
+                    "train_views": [subject.views[i] for i in train], "holdout_views": [subject.views[i] for i in hold],
+                    "size": [subject.cameras[0].width, subject.cameras[0].height]},
+        "gaussians": {"body": gb, "clothing": gc},
+        "machine": {"cpus": os.cpu_count(), "threads": args.threads, "platform": platform.platform(),
+                    "loadavg_start": [round(x, 2) for x in load0], "loadavg_end": [round(x, 2) for x in load1]},
+        "config": {k: v for k, v in vars(cfg).items()},
+        "physics": log.get("physics"),
+        "history": log["history"],
+    }
+    write_outputs(av, subject, out, metrics)
     m = held["masked"]
     line = (f"{args.subject}: {log['iterations']} steps in {log['train_seconds'] / 60:.1f} min; held-out masked "
             f"PSNR {m['psnr']:.2f} dB, SSIM {m['ssim']:.4f} (full frame {held['psnr']:.2f} dB)")

@@ -455,9 +455,10 @@ def clothing_chamfer(av: Avatar, subject: Subject) -> dict | None:
 
 def write_outputs(av: Avatar, subject: Subject, out, metrics: dict) -> None:
     """DIR/avatar.pt, DIR/metrics.json and the fitted meshes DIR/meshes.xdmf (body and
-    clothing per frame), all atomically."""
+    clothing per frame), each atomically, avatar.pt last: its presence is what marks a
+    finished fit (pica_ti.avatar.run_dir), so an interrupt before it leaves the folder
+    unfinished rather than finished without its report."""
     out = Path(out)
-    _save(out / "avatar.pt", {"avatar": av.init_args(), "state": av.state_dict()})
     with torch.no_grad():
         geo = [av.posed(t) for t in range(subject.frames)]
     times = np.arange(subject.frames) / float(subject.meta.get("fps", 30.0))
@@ -465,3 +466,4 @@ def write_outputs(av: Avatar, subject: Subject, out, metrics: dict) -> None:
                         {"body": (np.stack([g[0].numpy() for g in geo]), av.body_faces.numpy()),
                          "clothing": (np.stack([g[1].numpy() for g in geo]), av.cloth_faces.numpy())}, times)
     atomic_write_json(out / "metrics.json", metrics)
+    _save(out / "avatar.pt", {"avatar": av.init_args(), "state": av.state_dict()})

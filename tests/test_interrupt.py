@@ -94,16 +94,19 @@ def test_sigkill_leaves_the_last_checkpoint_readable(uninterrupted, tmp_path):
     np.testing.assert_allclose(read_xdmf_sequence(out / "meshes.xdmf")[1], uninterrupted, atol=1e-6, rtol=0)
 
 
-def _seconds_after(cmd, once, timeout=600):
+def _seconds_after(cmd, once, mark, timeout=600):
     """Run ``cmd`` to the end: (return code, stderr, seconds from the file ``once`` appearing
-    to the exit)."""
+    to the file ``mark`` appearing)."""
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not once.exists() and p.poll() is None and time.time() - t0 < timeout:
         time.sleep(0.01)
     seen = time.time()
+    while not mark.exists() and p.poll() is None and time.time() - t0 < timeout:
+        time.sleep(0.01)
+    marked = time.time()
     _, err = p.communicate(timeout=timeout)
-    return p.returncode, err, time.time() - seen
+    return p.returncode, err, marked - seen
 
 
 def _sigint_after(cmd, delay, once=None):
@@ -148,13 +151,16 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
     import torch
 
     base = [sys.executable, str(ROOT / "tools" / "fit.py"), str(tiny_subject), "--iters", "40", "--quiet"]
-    rc, err, seconds = _seconds_after(base + ["--out", str(tmp_path / "full")], tmp_path / "full")
+    # the training ends when checkpoint.pt first appears (it is saved once at the end of a run
+    # this short), so time that from the moment fit.py creates its folder
+    rc, err, seconds = _seconds_after(base + ["--out", str(tmp_path / "full")], tmp_path / "full",
+                                      tmp_path / "full" / "checkpoint.pt")
     assert rc == 0, err
     part = tmp_path / "part"
-    # timed from the moment fit.py creates its folder: on this VM the 40 steps run from about
-    # 2 s to 6 s after it (a delay from the start finished before the signal in a quiet CI run),
-    # so the signal comes at a seeded share of the uninterrupted run's time after its folder
-    # (a fixed 3.5-5 s came before the first step on a slow VM, and the test skipped)
+    # on this VM the 40 steps ran from about a third of that time to its end (a delay from the
+    # start finished before the signal in a quiet CI run; a fixed 3.5-5 s after the folder came
+    # before the first step on a slow VM, and the test skipped), so the signal comes at a
+    # seeded share of the uninterrupted run's training time
     delay = float(np.random.default_rng(4).uniform(0.58, 0.83)) * seconds
     rc, err = _sigint_after(base + ["--out", str(part)], delay, once=part)
     if rc == 0:
@@ -163,6 +169,7 @@ def test_fit_sigint_then_resume_ends_bit_for_bit_where_an_uninterrupted_fit_ends
     if not (part / "checkpoint.pt").is_file():
         pytest.skip(f"interrupted {delay:.1f} s after the folder appeared, before the first step")
     done = torch.load(part / "checkpoint.pt", weights_only=False)["iteration"]
+    assert done < 40, f"interrupted at step {done}: after the training, not within it"
     r = subprocess.run(base + ["--out", str(part), "--resume"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     a = torch.load(tmp_path / "full" / "avatar.pt", weights_only=False)

@@ -238,9 +238,10 @@ def test_serial_and_parallel_grid_builds_answer_alike(monkeypatch, cell_size):
             assert col.entries_capacity > cap, name  # the growth path ran
         out[name] = col.query(P, 0.2)
         found = out[name]["face"] >= 0
-        assert found.sum() > 50
+        assert 50 < found.sum() < len(P)  # some points lie beyond the radius
         np.testing.assert_allclose(out[name]["distance"][found], best[found], atol=_tol(), rtol=0)
-        assert np.array_equal(found, best <= 0.2 + _tol()) or np.abs(best[found != (best <= 0.2)] - 0.2).max() < _tol()
+        clear = np.abs(best - 0.2) > _tol()  # face -1 exactly where the true distance exceeds the radius
+        assert np.array_equal(found[clear], (best <= 0.2)[clear]), name
     for k in out["serial"]:
         np.testing.assert_array_equal(out["serial"][k], out["parallel"][k], err_msg=k)
 
